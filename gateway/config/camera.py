@@ -1,0 +1,49 @@
+"""`camera:` and `target:` sections: pinhole intrinsics and the concentric-ring target."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from pydantic import Field, field_validator
+
+from .base import PositiveFloat, Section
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class CameraConfig(Section):
+    """Pinhole camera on the nacelle axis (BRIEF section 5).
+
+    fx, fy: focal lengths, px. cx, cy: principal point, px. width, height: image size, px.
+    distance_mm: camera position on the nacelle axis, x in frame B, mm (it looks along -X_B).
+    distortion: optional OpenCV distortion coefficients [k1, k2, p1, p2, k3].
+    """
+
+    fx: PositiveFloat
+    fy: PositiveFloat
+    cx: Finite
+    cy: Finite
+    width: Annotated[int, Field(ge=16, le=20000)]
+    height: Annotated[int, Field(ge=16, le=20000)]
+    distance_mm: PositiveFloat
+    distortion: Annotated[list[Finite], Field(min_length=4, max_length=8)] | None = None
+
+
+class TargetConfig(Section):
+    """Concentric-ring target on the engine's front face.
+
+    ring_edges_mm: increasing radii (mm), an odd number, where the rings change colour. The band
+    r(k-1)..r(k) (r0 = 0) is black for odd k, white for even k; the plate is white to 1.2 * r_last.
+    """
+
+    ring_edges_mm: Annotated[list[PositiveFloat], Field(min_length=1)]
+
+    @field_validator("ring_edges_mm")
+    @classmethod
+    def _odd_increasing(cls, radii: list[float]) -> list[float]:
+        if len(radii) % 2 != 1:
+            raise ValueError(f"must hold an odd number of radii, got {len(radii)}")
+        for k in range(1, len(radii)):
+            if not radii[k] > radii[k - 1]:
+                raise ValueError(f"must be increasing: r[{k}] = {radii[k]} <= r[{k - 1}] = {radii[k - 1]}")
+        return radii

@@ -1,0 +1,58 @@
+"""The whole cell configuration: one YAML file, one validated, immutable object."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field, PrivateAttr
+
+from .axes import AxesConfig
+from .base import Section
+from .bus import CanConfig
+from .camera import CameraConfig, TargetConfig
+from .correction import CorrectionConfig
+from .kinematics import KinematicsConfig
+from .laser import LaserConfig
+from .simulation import DrivesConfig
+from .supervision import GatewayConfig
+from .trajectory import TrajectoryConfig
+from .zenoh import ZenohConfig
+
+
+class CellConfig(Section):
+    """Root of the config file. See README "Configuration" for every key.
+
+    cell_id: cell identifier, the `<id>` of the Zenoh key space `cell/<id>/...`.
+    cycle_ms: real-time cycle (SYNC period), ms.
+    """
+
+    cell_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]+$")]
+    cycle_ms: Annotated[float, Field(ge=0.5, le=100.0)] = 2.0
+    kinematics: KinematicsConfig
+    axes: AxesConfig
+    camera: CameraConfig
+    target: TargetConfig
+    laser: LaserConfig
+    can: CanConfig = Field(default_factory=CanConfig)
+    zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
+    trajectory: TrajectoryConfig
+    correction: CorrectionConfig = Field(default_factory=CorrectionConfig)
+    gateway: GatewayConfig = Field(default_factory=GatewayConfig)
+    drives: DrivesConfig = Field(default_factory=DrivesConfig)
+
+    _base_dir: Path = PrivateAttr(default_factory=Path.cwd)
+
+    @property
+    def base_dir(self) -> Path:
+        """Directory of the config file; relative paths in the config are taken from here."""
+        return self._base_dir
+
+    def resolve(self, path: str | Path) -> Path:
+        """A path from the config, made absolute relative to the config file's directory."""
+        p = Path(path).expanduser()
+        return p if p.is_absolute() else (self._base_dir / p).resolve()
+
+    @property
+    def cycle_s(self) -> float:
+        return self.cycle_ms / 1000.0

@@ -1,0 +1,23 @@
+"""`correction:` section: how vision measurements correct the running trajectory (BRIEF section 4)."""
+
+from __future__ import annotations
+
+from .base import PositiveFloat, Section
+
+
+class CorrectionConfig(Section):
+    """Online correction bounds.
+
+    threshold_mm, threshold_deg: deviation below which no correction is applied.
+    max_step_mm, max_step_deg: largest correction accepted from one measurement.
+    max_total_mm, max_total_deg: largest accumulated correction.
+    max_age_s: measurements older than this (by their stamp) are rejected as stale.
+    """
+
+    threshold_mm: PositiveFloat = 0.2
+    threshold_deg: PositiveFloat = 0.02
+    max_step_mm: PositiveFloat = 5.0
+    max_step_deg: PositiveFloat = 0.5
+    max_total_mm: PositiveFloat = 15.0
+    max_total_deg: PositiveFloat = 1.0
+    max_age_s: PositiveFloat = 0.5

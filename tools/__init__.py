@@ -1,0 +1,1 @@
+"""cellgate tools: the command line, the vcan (User-Mode Linux) harness, benchmarks."""

@@ -1,0 +1,1 @@
+"""The `cellgate` command line. Each subcommand is one module in tools/cli/commands/."""
