@@ -16,7 +16,7 @@ __all__ = ["NodeId", "NonNegativeFloat", "Port", "PositiveFloat", "Section", "Ve
 class Section(BaseModel):
     """Base of every config section: strict keys, immutable, no type coercion from strings."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]

@@ -11,22 +11,17 @@ the opposite sign; cellgate follows eq. 3.
 
 The inverse is taken on the branch x <= B0 (the long link leaning toward its pivot), which is the
 whole travel of a real slider; reaching beyond it is a WorkspaceError, never a NaN.
+Every method takes a float (one pose, `ops=SCALAR`) or a numpy array (`ops=VECTOR`).
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .errors import WorkspaceError
-
-_REAR_FRONT = np.array([1.0, -1.0])
-
-
-def _first_bad(mask: np.ndarray, axes: tuple[str, str]) -> tuple[int | None, str]:
-    """(point index or None for a single pair, axis name) of the first True in a (..., 2) mask."""
-    flat = mask.reshape(-1, 2)
-    row = int(np.flatnonzero(flat.any(axis=1))[0])
-    return (row if mask.ndim > 1 else None), axes[int(np.flatnonzero(flat[row])[0])]
+from .ops import SCALAR, VECTOR, any_true, first_true, pick
 
 
 class ScissorLift:
@@ -39,53 +34,53 @@ class ScissorLift:
         self.B0 = float(B0_mm)
         self.S = float(S_mm)
         self.reach = 2.0 * self.L
-        self.h0 = float(np.sqrt(self.reach**2 - self.B0**2))
+        self.h0 = math.sqrt(self.reach**2 - self.B0**2)
         """Support height above the long link's foot with the slider home."""
         self.z_max = self.reach - self.h0
         """Largest lift, with the long link vertical (slider at x = B0)."""
 
-    def heights(self, x, axes: tuple[str, str] = ("B1", "B2")) -> np.ndarray:
-        """Support lifts z (mm) for slider travels x (mm), eqs. 1, 2; x is (..., 2) for (B1, B2)."""
-        x = np.asarray(x, dtype=float)
+    def height(self, x, axis: str = "B1", ops=VECTOR):
+        """Support lift z (mm) for slider travel x (mm), eqs. 1, 2."""
         span = self.B0 - x
-        bad = np.abs(span) > self.reach
-        if bad.any():
-            i, axis = _first_bad(bad, axes)
-            xv = float(x.reshape(-1, 2)[i or 0, axes.index(axis)])
+        bad = abs(span) > self.reach
+        if any_true(bad):
+            i = first_true(bad)
+            xv = pick(x, i)
             raise WorkspaceError(
                 f"{axis} = {xv:.4f} mm puts the slider {abs(self.B0 - xv):.4f} mm from its pivot, "
                 f"beyond the long link 2L = {self.reach:.4f} mm",
                 axis=axis,
                 index=i,
             )
-        return np.sqrt(self.reach**2 - span**2) - self.h0
+        return ops.sqrt(self.reach**2 - span * span) - self.h0
 
-    def sliders(self, z, axes: tuple[str, str] = ("B1", "B2")) -> np.ndarray:
-        """Slider travels x (mm) that lift the supports by z (mm), eqs. 4, 5; z is (..., 2) for (B1, B2)."""
-        z = np.asarray(z, dtype=float)
+    def slider(self, z, axis: str = "B1", ops=VECTOR):
+        """Slider travel x (mm) that lifts its support by z (mm), eqs. 4, 5."""
         w = self.h0 + z
         bad = (w > self.reach) | (w < 0.0)
-        if bad.any():
-            i, axis = _first_bad(bad, axes)
-            zv = float(z.reshape(-1, 2)[i or 0, axes.index(axis)])
+        if any_true(bad):
+            i = first_true(bad)
             raise WorkspaceError(
-                f"{axis}: support lift {zv:.4f} mm is outside the scissor's reach "
+                f"{axis}: support lift {pick(z, i):.4f} mm is outside the scissor's reach "
                 f"[{-self.h0:.4f}, {self.z_max:.4f}] mm",
                 axis=axis,
                 index=i,
             )
-        return self.B0 - np.sqrt(self.reach**2 - w**2)
+        return self.B0 - ops.sqrt(self.reach**2 - w * w)
 
     def dslider_dz(self, z) -> np.ndarray:
         """dx/dz of eqs. 4, 5: unbounded as the long link nears vertical (loss of lift authority)."""
         w = self.h0 + np.asarray(z, dtype=float)
         return w / np.sqrt(self.reach**2 - w**2)
 
-    def pitch(self, z1, z2) -> np.ndarray:
+    def pitch(self, z1, z2, ops=VECTOR):
         """Platform pitch theta (rad) from the rear and front support lifts, eq. 3."""
-        return np.arctan((np.asarray(z1, dtype=float) - z2) / self.S)
+        return ops.atan((z1 - z2) / self.S)
 
-    def supports(self, z, theta) -> np.ndarray:
-        """Rear and front support lifts (..., [z1, z2]) for platform height z and pitch theta (rad)."""
-        half = (0.5 * self.S) * np.tan(theta)
-        return np.asarray(z)[..., None] + half[..., None] * _REAR_FRONT
+    def supports(self, z, theta, ops=VECTOR):
+        """Rear and front support lifts (z1, z2) for platform height z and pitch theta (rad)."""
+        half = (0.5 * self.S) * ops.tan(theta)
+        return z + half, z - half
+
+
+__all__ = ["SCALAR", "VECTOR", "ScissorLift"]

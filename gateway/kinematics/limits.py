@@ -9,6 +9,8 @@ from gateway.config import AXIS_NAMES, AXIS_UNITS, AxesConfig
 from .errors import AxisLimitError, KinematicsError
 
 INT32 = (-(2**31), 2**31 - 1)
+LIMIT_TOLERANCE = 1e-9
+"""Axis units. IK round-off at a travel end (e.g. -1e-13 mm for a slider at home) is not a violation."""
 
 
 class JointSpace:
@@ -27,7 +29,7 @@ class JointSpace:
     def check(self, q: np.ndarray) -> None:
         """Raise AxisLimitError for the first axis value (..., 5) outside [min, max]."""
         q = np.asarray(q, dtype=float)
-        bad = (q < self.lower) | (q > self.upper)
+        bad = (q < self.lower - LIMIT_TOLERANCE) | (q > self.upper + LIMIT_TOLERANCE)
         if not bad.any():
             return
         flat = bad.reshape(-1, 5)

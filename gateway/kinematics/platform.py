@@ -4,7 +4,8 @@
 
 A *pose* is an array (..., 5): target centre x, y, z in frame A (mm), pitch theta and yaw psi
 (degrees). An *axis vector* is an array (..., 5) in AXIS_NAMES order: X, Y, B1, B2 (mm), C (deg).
-Every function takes one pose (shape (5,)) or many (shape (N, 5)) alike.
+Every method takes one pose (shape (5,)) or many (shape (N, 5)) alike; one pose runs on `math`,
+many on numpy, through the same formulas (see ops.py).
 """
 
 from __future__ import annotations
@@ -17,9 +18,11 @@ from gateway.config import CellConfig
 from .errors import KinematicsError, WorkspaceError
 from .lift import ScissorLift
 from .limits import JointSpace
+from .ops import SCALAR, VECTOR, any_true, first_true, pick
 
 POSE_FIELDS = ("x_mm", "y_mm", "z_mm", "pitch_deg", "yaw_deg")
-_PITCH_LIMIT_DEG = 89.0
+PITCH_LIMIT_DEG = 89.0
+"""tan(theta) in the support heights: beyond this the model is meaningless for a real platform."""
 
 
 class PosePlatform:
@@ -27,7 +30,7 @@ class PosePlatform:
 
     def __init__(self, lift: ScissorLift, tool_offset_mm, joints: JointSpace):
         self.lift = lift
-        self.t = np.asarray(tool_offset_mm, dtype=float)
+        self.t = tuple(float(v) for v in tool_offset_mm)
         self.joints = joints
 
     @classmethod
@@ -39,22 +42,20 @@ class PosePlatform:
     def inverse(self, pose, check_limits: bool = True) -> np.ndarray:
         """Axis vector(s) that put the target at `pose`; raises KinematicsError if it cannot."""
         pose = _finite(pose, "pose")
-        pitch = pose[..., 3]
-        if (np.abs(pitch) > _PITCH_LIMIT_DEG).any():
-            i = _first(np.abs(pitch) > _PITCH_LIMIT_DEG)
+        cols, ops = _columns(pose)
+        x, y, z, pitch, yaw = cols
+        steep = abs(pitch) > PITCH_LIMIT_DEG
+        if any_true(steep):
+            i = first_true(steep)
             raise WorkspaceError(
-                f"pitch {float(pitch.flat[i or 0]):.4f} deg is beyond +-{_PITCH_LIMIT_DEG} deg",
-                axis="B1",
-                index=i,
+                f"pitch {pick(pitch, i):.4f} deg is beyond +-{PITCH_LIMIT_DEG} deg", axis="B1", index=i
             )
-        angles = np.radians(pose[..., 3:5])
-        theta = angles[..., 0]
-        rt = self._rotated_offset(np.cos(angles), np.sin(angles))
-        q = np.empty_like(pose)
-        q[..., 0] = pose[..., 0] - rt[0]
-        q[..., 1] = pose[..., 1] - rt[1]
-        q[..., 2:4] = self.lift.sliders(self.lift.supports(pose[..., 2] - rt[2], theta))
-        q[..., 4] = pose[..., 4]
+        theta = ops.radians(pitch)
+        rx, ry, rz = self._rotated_offset(theta, ops.radians(yaw), ops)
+        z1, z2 = self.lift.supports(z - rz, theta, ops)
+        q = _assemble(
+            pose, (x - rx, y - ry, self.lift.slider(z1, "B1", ops), self.lift.slider(z2, "B2", ops), yaw)
+        )
         if check_limits:
             self.joints.check(q)
         return q
@@ -64,23 +65,20 @@ class PosePlatform:
         q = _finite(q, "axis vector")
         if check_limits:
             self.joints.check(q)
-        z12 = self.lift.heights(q[..., 2:4])
-        theta = self.lift.pitch(z12[..., 0], z12[..., 1])
-        angles = np.stack([theta, np.radians(q[..., 4])], axis=-1)
-        rt = self._rotated_offset(np.cos(angles), np.sin(angles))
-        pose = np.empty_like(q)
-        pose[..., 0] = q[..., 0] + rt[0]
-        pose[..., 1] = q[..., 1] + rt[1]
-        pose[..., 2] = 0.5 * (z12[..., 0] + z12[..., 1]) + rt[2]
-        pose[..., 3] = np.degrees(theta)
-        pose[..., 4] = q[..., 4]
-        return pose
+        cols, ops = _columns(q)
+        qx, qy, b1, b2, c = cols
+        z1 = self.lift.height(b1, "B1", ops)
+        z2 = self.lift.height(b2, "B2", ops)
+        theta = self.lift.pitch(z1, z2, ops)
+        rx, ry, rz = self._rotated_offset(theta, ops.radians(c), ops)
+        return _assemble(q, (qx + rx, qy + ry, 0.5 * (z1 + z2) + rz, ops.degrees(theta), c))
 
     def inverse_counts(self, pose) -> np.ndarray:
         """Integer encoder counts (..., 5) for pose(s), limits checked."""
         return self.joints.to_counts(self.inverse(pose))
 
     def forward_counts(self, counts) -> np.ndarray:
+        """Pose(s) for integer encoder counts (..., 5)."""
         return self.forward(self.joints.from_counts(counts))
 
     # -- orientation ----------------------------------------------------------------------------
@@ -95,20 +93,15 @@ class PosePlatform:
         d = m[..., :, 0]
         yaw = np.arcsin(np.clip(d[..., 1], -1.0, 1.0))
         pitch = np.arctan2(-d[..., 2], d[..., 0])
-        platform = Rotation.from_euler(
-            "ZY", np.stack([np.zeros_like(pitch), pitch], axis=-1)
-        ) * Rotation.from_euler("z", yaw)
-        leftover = (platform.inv() * rotation).as_rotvec()
-        roll = leftover[..., 0]
+        platform = _about(_Y, pitch) * _about(_Z, yaw)
+        roll = (platform.inv() * rotation).as_rotvec()[..., 0]
         return np.degrees(pitch), np.degrees(yaw), np.degrees(roll)
 
     @staticmethod
     def rotation(pose) -> Rotation:
         """Orientation RotY(theta) * RotZ(psi) of the target frame for pose(s)."""
         pose = np.asarray(pose, dtype=float)
-        return Rotation.from_euler("y", pose[..., 3], degrees=True) * Rotation.from_euler(
-            "z", pose[..., 4], degrees=True
-        )
+        return _about(_Y, np.radians(pose[..., 3])) * _about(_Z, np.radians(pose[..., 4]))
 
     # -- conditioning ---------------------------------------------------------------------------
     def jacobian(self, pose) -> np.ndarray:
@@ -121,11 +114,12 @@ class PosePlatform:
         a = cp * tx - sp * ty  # x of RotZ(psi) t
         b = sp * tx + cp * ty  # y of RotZ(psi) t
         deg = np.pi / 180.0
-        dox = (-(-st * a + ct * tz) * deg, -(ct * -b) * deg)
+        # Platform origin o = p - RotY(theta) RotZ(psi) t: its derivatives in theta and psi.
+        dox = ((st * a - ct * tz) * deg, ct * b * deg)
         doy = (np.zeros_like(th), -a * deg)
-        doz = ((ct * a + st * tz) * deg, -(st * b) * deg)
-        z12 = self.lift.supports(z - (-st * a + ct * tz), th)
-        g1, g2 = np.moveaxis(self.lift.dslider_dz(z12), -1, 0)
+        doz = ((ct * a + st * tz) * deg, -st * b * deg)
+        z1, z2 = self.lift.supports(z - (ct * tz - st * a), th)
+        g1, g2 = self.lift.dslider_dz(z1), self.lift.dslider_dz(z2)
         dtan = 0.5 * self.lift.S / ct**2 * deg
         one, zero = np.ones_like(th), np.zeros_like(th)
         rows = [
@@ -141,24 +135,44 @@ class PosePlatform:
         """2-norm condition number of the Jacobian (in mm and degrees); large means near-singular."""
         return np.linalg.cond(self.jacobian(pose))
 
-    def _rotated_offset(self, cos, sin) -> np.ndarray:
-        """RotY(theta) * RotZ(psi) * t as (x, y, z), from cos and sin of (..., [theta, psi])."""
+    def _rotated_offset(self, theta, psi, ops):
+        """RotY(theta) * RotZ(psi) * t as (x, y, z)."""
         tx, ty, tz = self.t
-        ct, cp = cos[..., 0], cos[..., 1]
-        st, sp = sin[..., 0], sin[..., 1]
+        ct, st, cp, sp = ops.cos(theta), ops.sin(theta), ops.cos(psi), ops.sin(psi)
         a = cp * tx - sp * ty
         return ct * a + st * tz, sp * tx + cp * ty, ct * tz - st * a
 
 
+_Y = np.array([0.0, 1.0, 0.0])
+_Z = np.array([0.0, 0.0, 1.0])
+
+
+def _about(axis: np.ndarray, angle_rad) -> Rotation:
+    """Rotation(s) by angle(s) about a fixed axis: one for a scalar angle, N for an (N,) array."""
+    return Rotation.from_rotvec(np.asarray(angle_rad, dtype=float)[..., None] * axis)
+
+
+def _columns(arr: np.ndarray):
+    """The five components of a (5,) array as floats (math path) or of (..., 5) as arrays (numpy path)."""
+    if arr.ndim == 1:
+        return arr.tolist(), SCALAR
+    return [arr[..., k] for k in range(5)], VECTOR
+
+
+def _assemble(like: np.ndarray, cols) -> np.ndarray:
+    if like.ndim == 1:
+        return np.array(cols, dtype=float)
+    out = np.empty_like(like)
+    for k, col in enumerate(cols):
+        out[..., k] = col
+    return out
+
+
 def _finite(values, what: str) -> np.ndarray:
     arr = np.asarray(values, dtype=float)
-    if arr.shape[-1:] != (5,):
+    if arr.ndim == 0 or arr.shape[-1] != 5:
         raise KinematicsError(f"{what} must have 5 components, got shape {arr.shape}")
-    if not np.isfinite(arr).all():
-        i = _first(~np.isfinite(arr).all(axis=-1))
-        raise KinematicsError(f"{what} contains NaN or infinity", index=i)
+    finite = np.isfinite(arr)
+    if not finite.all():
+        raise KinematicsError(f"{what} contains NaN or infinity", index=first_true(~finite.all(axis=-1)))
     return arr
-
-
-def _first(mask: np.ndarray) -> int | None:
-    return int(np.flatnonzero(mask)[0]) if mask.ndim else None
