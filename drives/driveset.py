@@ -1,0 +1,173 @@
+"""All simulated drives of a cell on one bus connection, with their clock and runtime control."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import can
+import canopen
+
+from gateway.config import AXIS_NAMES, PROJECT_CONFIG_DIR, CellConfig
+
+from .drive import FOREVER, SimDrive
+
+
+def eds_path(cfg: CellConfig) -> Path:
+    """The drive EDS: `drives.eds` relative to the config file, else the project's config/ copy."""
+    path = cfg.resolve(cfg.drives.eds)
+    if not path.exists() and not Path(cfg.drives.eds).is_absolute():
+        path = PROJECT_CONFIG_DIR / cfg.drives.eds
+    if not path.exists():
+        raise ValueError(f"drives.eds: no such EDS file: {path}")
+    return path
+
+
+def open_bus(cfg: CellConfig) -> can.BusABC:
+    """A python-can bus for the config's `can:` section."""
+    return can.Bus(interface=cfg.can.interface, channel=cfg.can.channel)
+
+
+class DriveSet:
+    """The cell's simulated drives, one per configured axis, sharing one bus connection.
+
+    `bus` is a python-can bus (each process or in-process user needs its own bus object on the
+    virtual interface, since a bus does not receive its own frames); None opens one from `cfg.can`.
+
+    >>> drives = DriveSet(cfg, can.Bus(interface="virtual", channel="cellgate"))
+    >>> drives.start(); drives["X"].state; drives.stop()
+    """
+
+    def __init__(self, cfg: CellConfig, bus: can.BusABC | None = None):
+        self.cfg = cfg
+        eds = eds_path(cfg)
+        self._own_bus = bus is None
+        self.bus = bus
+        self.drives = {
+            name: SimDrive(name, axis, cfg.drives, cfg.cycle_s, eds) for name, axis in cfg.axes.items()
+        }
+        self.network: canopen.Network | None = None
+        self._stop = threading.Event()
+        self._clock: threading.Thread | None = None
+
+    def __getitem__(self, key: str | int) -> SimDrive:
+        """A drive by axis name ("X") or node id (1)."""
+        if isinstance(key, int) or (isinstance(key, str) and key.isdigit()):
+            nid = int(key)
+            for drive in self.drives.values():
+                if drive.node.id == nid:
+                    return drive
+            raise KeyError(f"no drive with node id {nid}")
+        if key not in self.drives:
+            raise KeyError(f"unknown axis {key!r}; axes are {', '.join(AXIS_NAMES)}")
+        return self.drives[key]
+
+    def __iter__(self):
+        return iter(self.drives.values())
+
+    def start(self) -> DriveSet:
+        """Connect, boot every node (boot-up message, heartbeat) and start the drives' clock."""
+        if self.bus is None:
+            self.bus = open_bus(self.cfg)
+        self.network = canopen.Network(self.bus)
+        self.network.connect()
+        for drive in self:
+            drive.attach(self.network)
+        for drive in self:
+            drive.boot()
+        self._stop.clear()
+        self._clock = threading.Thread(target=self._run_clock, name="drives-clock", daemon=True)
+        self._clock.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the clock and every producer, and release the bus (shut down only if opened here)."""
+        self._stop.set()
+        if self._clock is not None:
+            self._clock.join(timeout=2.0)
+        for drive in self:
+            drive.detach()
+        if self.network is not None:
+            if self.network.notifier is not None:
+                self.network.notifier.stop(self.network.NOTIFIER_SHUTDOWN_TIMEOUT)
+            if self._own_bus:
+                self.bus.shutdown()
+                self.bus = None
+            self.network = None
+
+    def __enter__(self) -> DriveSet:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def _run_clock(self) -> None:
+        """Between SYNCs: watchdogs (loss of SYNC, master heartbeat) and the drives' free-running ticks."""
+        period = self.cfg.cycle_s
+        while not self._stop.wait(period):
+            now = time.monotonic()
+            for drive in self:
+                drive.poll(now)
+
+    def status(self) -> list[dict]:
+        return [drive.snapshot() for drive in self]
+
+    def control(self, line: str) -> str:
+        """One runtime-control command (README "cellgate drives"); returns the one-line reply.
+
+        silence NODE on|off · delay NODE MS · drop NODE N|all|off · fault NODE CODE · status [NODE]
+        NODE is a node id or an axis name. Each command is also reachable over SDO on 0x2000.
+        """
+        words = line.split()
+        if not words:
+            return ""
+        cmd, args = words[0].lower(), words[1:]
+        try:
+            if cmd == "status":
+                return json.dumps(self[args[0]].snapshot() if args else self.status())
+            if cmd not in _COMMANDS or len(args) != 2:
+                raise ValueError(
+                    f"unknown command {line.strip()!r}; use {'/'.join(_COMMANDS)} NODE VALUE or status [NODE]"
+                )
+            drive = self[args[0]]
+            sub, value = _COMMANDS[cmd](args[1])
+            drive.write(0x2000, sub, value)
+        except (KeyError, ValueError, IndexError) as exc:
+            return f"error: {exc.args[0] if exc.args else exc}"
+        except canopen.sdo.SdoAbortedError as exc:
+            return f"error: refused by node: {exc}"
+        return f"ok {cmd} {drive.node.id} {args[1]}"
+
+
+def _on_off(text: str) -> tuple[int, int]:
+    if text.lower() not in ("on", "off", "1", "0"):
+        raise ValueError(f"silence takes on or off, not {text!r}")
+    return 1, int(text.lower() in ("on", "1"))
+
+
+def _delay(text: str) -> tuple[int, int]:
+    ms = int(text)
+    if not 0 <= ms <= 65535:
+        raise ValueError(f"delay must be 0..65535 ms, not {ms}")
+    return 2, ms
+
+
+def _drop(text: str) -> tuple[int, int]:
+    n = {"all": FOREVER, "off": 0}.get(text.lower())
+    if n is None:
+        n = int(text)
+        if not 0 <= n < FOREVER:
+            raise ValueError(f"drop takes a count 0..{FOREVER - 1}, all or off, not {text!r}")
+    return 3, n
+
+
+def _fault(text: str) -> tuple[int, int]:
+    code = int(text, 0)
+    if not 0 < code <= 0xFFFF:
+        raise ValueError(f"fault code must be 0x0001..0xFFFF, not {text!r}")
+    return 4, code
+
+
+_COMMANDS = {"silence": _on_off, "delay": _delay, "drop": _drop, "fault": _fault}
