@@ -1,0 +1,349 @@
+"""The CANopen master: boot, SDO configuration, PDO setup, NMT, CiA 402 sequencing, heartbeat, EMCY.
+
+Lifecycle (like a ros2_control hardware interface):
+
+- `open()`: connect the bus, one `canopen.BaseNode402` per axis from the drive EDS.
+- `boot()`: NMT reset communication, then wait for every node's boot-up or heartbeat; the timeout
+  names the missing nodes.
+- `configure()`: in pre-operational, over SDO: mode 8 (CSP), the PDO layout, heartbeat producer
+  (0x1017) and consumer of the gateway's heartbeat (0x1016), following-error window (0x6065) and
+  software limits (0x607D) from the config.
+- `start()`: NMT start, waiting until each node's heartbeat reports OPERATIONAL.
+- `enable(axes)` / `disable()`: the CiA 402 sequence, one transition at a time, each with its own
+  timeout. It runs in a command thread while the real-time loop streams SYNC and RPDOs: the
+  controlword goes out in the cyclic RPDO, the statusword comes back in the cyclic TPDO.
+- Per cycle, non-blocking: `write_targets(counts)` then `sync()`; feedback is kept up to date by the
+  TPDO callbacks in `AxisLink`. SDO is never used from the cyclic path.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import can
+import canopen
+from canopen.profiles.p402 import BaseNode402, State402
+
+from gateway.config import AXIS_NAMES, CellConfig
+
+from .layout import CONTROLWORD, LAYOUTS, PdoLayout
+
+log = logging.getLogger(__name__)
+
+NMT_STATES = {0: "BOOT-UP", 4: "STOPPED", 5: "OPERATIONAL", 127: "PRE-OPERATIONAL"}
+NMT_OPERATIONAL = 5
+_NMT_RESET_COMMUNICATION = 0x82
+STATUSWORD_FAULT = 0x0008
+
+
+class MasterError(RuntimeError):
+    """A CANopen service that failed; the message names the node, the axis and what was expected."""
+
+
+def drive_state(statusword: int) -> str:
+    """CiA 402 state name of a statusword (canopen's State402 masks)."""
+    for state, (mask, bits) in State402.SW_MASK.items():
+        if statusword & mask == bits:
+            return state
+    return "UNKNOWN"
+
+
+@dataclass
+class Emergency:
+    """One EMCY received from a drive."""
+
+    node_id: int
+    axis: str
+    code: int
+    register: int
+    description: str
+    monotonic_ns: int
+
+    def __str__(self) -> str:
+        what = f", {self.description}" if self.description else ""
+        return f"EMCY 0x{self.code:04X}{what} (error register 0x{self.register:02X})"
+
+
+@dataclass
+class AxisLink:
+    """One drive as the cyclic path sees it: PDO variables to write, feedback kept by callbacks.
+
+    Feedback fields are written by the CAN notifier thread and read by the loop; each is a single
+    Python object assignment, so a reader sees either the old or the new value.
+    """
+
+    axis: str
+    node: BaseNode402
+    actual: int = 0
+    statusword: int = 0
+    feedback_sync: int = -1
+    """SYNC number (Master.sync_count) the last position feedback answered."""
+    heartbeat_ns: int = 0
+    """time.monotonic_ns() of the last heartbeat or boot-up (wall time even under a stepped clock)."""
+    nmt_state: int = -1
+    emergencies: deque = field(default_factory=lambda: deque(maxlen=32))
+    target_var: object = None
+    target_pdo: object = None
+    control_pdo: object = None
+    control_sent: bytes = b""
+
+    @property
+    def node_id(self) -> int:
+        return self.node.id
+
+    @property
+    def state(self) -> str:
+        return drive_state(self.statusword)
+
+    @property
+    def label(self) -> str:
+        return f"node {self.node_id} ({self.axis})"
+
+
+class Master:
+    """CANopen master of the five axis drives on one bus."""
+
+    def __init__(self, cfg: CellConfig, bus: can.BusABC | None = None, layout: PdoLayout | None = None):
+        self.cfg = cfg
+        self.layout = layout or LAYOUTS[cfg.gateway.pdo_layout]
+        self._own_bus = bus is None
+        self._bus = bus
+        self.network = canopen.Network()
+        self.links: list[AxisLink] = []
+        self.sync_count = 0
+        self._feedback = threading.Condition()
+        self._heartbeat_task = None
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def open(self) -> Master:
+        """Connect the bus and create the nodes from the EDS."""
+        c = self.cfg.can
+        if self._bus is None:
+            self._bus = can.Bus(interface=c.interface, channel=c.channel, receive_own_messages=False)
+        self.network.bus = self._bus
+        self.network.connect()
+        eds = str(self.cfg.resolve(self.cfg.drives.eds))
+        for axis in AXIS_NAMES:
+            node = BaseNode402(self.cfg.axes[axis].node_id, eds)
+            self.network.add_node(node)
+            link = AxisLink(axis, node)
+            self.links.append(link)
+            self.network.subscribe(0x700 + node.id, self._heartbeat_cb(link))
+            node.emcy.add_callback(self._emcy_cb(link))
+            node.sdo.RESPONSE_TIMEOUT = self.cfg.gateway.sdo_timeout_s
+        return self
+
+    def close(self) -> None:
+        """Stop the gateway heartbeat and disconnect (the bus is shut down only if we opened it)."""
+        if self._heartbeat_task is not None:
+            self._heartbeat_task.stop()
+            self._heartbeat_task = None
+        if self.network.notifier is not None:
+            self.network.notifier.stop(1.0)
+            self.network.notifier = None
+        if self._own_bus and self._bus is not None:
+            self._bus.shutdown()
+        self._bus = None
+
+    def boot(self, links: list[AxisLink] | None = None) -> None:
+        """Reset communication of the nodes and wait for each one's boot-up or heartbeat."""
+        links = links if links is not None else self.links
+        start = time.monotonic_ns()
+        for link in links:
+            self.network.send_message(0, [_NMT_RESET_COMMUNICATION, link.node_id])
+        timeout = self.cfg.gateway.boot_timeout_s
+        deadline = start + int(timeout * 1e9)
+        while True:
+            missing = [link for link in links if link.heartbeat_ns <= start]
+            if not missing:
+                return
+            if time.monotonic_ns() > deadline:
+                names = ", ".join(link.label for link in missing)
+                raise MasterError(f"boot: no boot-up or heartbeat within {timeout:g} s from {names}")
+            time.sleep(0.005)
+
+    def configure(self, links: list[AxisLink] | None = None) -> None:
+        """SDO configuration of each node in pre-operational (see the module docstring)."""
+        for link in links if links is not None else self.links:
+            try:
+                self._configure_node(link)
+            except (canopen.SdoError, MasterError) as exc:
+                raise MasterError(f"configure {link.label}: {exc}") from None
+
+    def start(self, links: list[AxisLink] | None = None) -> None:
+        """NMT start; wait until each node's heartbeat reports OPERATIONAL."""
+        links = links if links is not None else self.links
+        for link in links:
+            link.node.nmt.send_command(0x01)
+        deadline = time.monotonic() + self.cfg.gateway.boot_timeout_s
+        while any(link.nmt_state != NMT_OPERATIONAL for link in links):
+            if time.monotonic() > deadline:
+                bad = ", ".join(
+                    f"{link.label} is {NMT_STATES.get(link.nmt_state, link.nmt_state)}"
+                    for link in links
+                    if link.nmt_state != NMT_OPERATIONAL
+                )
+                raise MasterError(
+                    f"NMT start: not OPERATIONAL within {self.cfg.gateway.boot_timeout_s:g} s: {bad}"
+                )
+            time.sleep(0.005)
+
+    def start_heartbeat(self) -> None:
+        """Produce the gateway's heartbeat (node gateway.node_id, OPERATIONAL) for the drives to consume."""
+        g = self.cfg.gateway
+        self._heartbeat_task = self.network.send_periodic(
+            0x700 + g.node_id, bytes([NMT_OPERATIONAL]), g.heartbeat_ms / 1000.0
+        )
+
+    # -- CiA 402 sequencing (command thread; needs the cyclic SYNC running) ---------------------
+    def enable(self, links: list[AxisLink] | None = None) -> None:
+        """Bring each drive to OPERATION ENABLED, one transition at a time with its own timeout."""
+        for link in links if links is not None else self.links:
+            self._sequence(link, "OPERATION ENABLED")
+
+    def disable(self, links: list[AxisLink] | None = None) -> None:
+        """Shut down then disable voltage: each drive ends in SWITCH ON DISABLED."""
+        for link in links if links is not None else self.links:
+            if link.state in ("OPERATION ENABLED", "SWITCHED ON", "QUICK STOP ACTIVE", "READY TO SWITCH ON"):
+                self._sequence(link, "SWITCH ON DISABLED")
+
+    def _sequence(self, link: AxisLink, goal: str) -> None:
+        timeout = self.cfg.gateway.enable_timeout_s
+        for _ in range(8):
+            state = link.state
+            if state == goal:
+                return
+            if (state, goal) in State402.TRANSITIONTABLE:
+                nxt = goal
+            elif goal == "SWITCH ON DISABLED":
+                raise MasterError(f"{link.label}: cannot go from {state} to {goal}")
+            else:
+                nxt = State402.next_state_indirect(state)
+            if state == "FAULT":
+                # Fault reset acts on a rising edge of bit 7: clear it for a few cycles first.
+                link.node.controlword = 0
+                time.sleep(3 * self.cfg.cycle_s)
+            try:
+                link.node.controlword = State402.TRANSITIONTABLE[(state, nxt)]
+            except KeyError:
+                raise MasterError(f"{link.label}: no CiA 402 transition from {state} toward {goal}") from None
+            deadline = time.monotonic() + timeout
+            while link.state != nxt:
+                if time.monotonic() > deadline:
+                    raise MasterError(
+                        f"{link.label}: {state} -> {nxt} not confirmed within {timeout:g} s "
+                        f"(statusword 0x{link.statusword:04X}, {link.state})"
+                    )
+                time.sleep(0.001)
+        raise MasterError(f"{link.label}: did not reach {goal} (stuck in {link.state})")
+
+    # -- cyclic path: non-blocking ---------------------------------------------------------
+    def write_targets(self, counts) -> None:
+        """Target positions into the RPDOs and send them (the controlword PDO only when it changed)."""
+        for link, value in zip(self.links, counts):
+            link.target_var.raw = value
+            link.target_pdo.transmit()
+            if link.control_pdo is not None:
+                data = bytes(link.control_pdo.data)
+                if data != link.control_sent:
+                    link.control_pdo.transmit()
+                    link.control_sent = data
+
+    def sync(self) -> None:
+        """Produce one SYNC."""
+        self.sync_count += 1
+        self.network.send_message(0x80, b"")
+
+    def wait_feedback(self, timeout_s: float) -> bool:
+        """Block until every node has answered the last SYNC (only for a stepped clock)."""
+        target = self.sync_count
+        with self._feedback:
+            return self._feedback.wait_for(
+                lambda: all(link.feedback_sync >= target for link in self.links), timeout_s
+            )
+
+    # -- callbacks (CAN notifier thread) ------------------------------------------------------
+    def _heartbeat_cb(self, link: AxisLink):
+        def on_heartbeat(can_id: int, data: bytearray, timestamp: float) -> None:
+            if data:
+                link.nmt_state = data[0] & 0x7F
+                link.heartbeat_ns = time.monotonic_ns()
+
+        return on_heartbeat
+
+    def _emcy_cb(self, link: AxisLink):
+        def on_emcy(entry) -> None:
+            if entry.code & 0xFF00:  # 0x00xx is "error reset / no error"
+                link.emergencies.append(
+                    Emergency(
+                        link.node_id,
+                        link.axis,
+                        entry.code,
+                        entry.register,
+                        entry.get_desc(),
+                        time.monotonic_ns(),
+                    )
+                )
+
+        return on_emcy
+
+    def _tpdo_cb(self, link: AxisLink):
+        values = link.node.tpdo_values
+
+        def on_tpdo(pdo_map) -> None:
+            # BaseNode402's own callback has already updated tpdo_values for this map.
+            link.statusword = values.get(0x6041, link.statusword)
+            if 0x6064 in values:
+                link.actual = values[0x6064]
+                with self._feedback:
+                    link.feedback_sync = self.sync_count
+                    self._feedback.notify_all()
+
+        return on_tpdo
+
+    # -- configuration ------------------------------------------------------------------------
+    def _configure_node(self, link: AxisLink) -> None:
+        node, axis_cfg, g = link.node, self.cfg.axes[link.axis], self.cfg.gateway
+        node.nmt.send_command(0x80)  # enter PRE-OPERATIONAL
+        sdo = node.sdo
+        sdo[0x6060].raw = 8  # cyclic synchronous position
+        sdo[0x1017].raw = round(g.heartbeat_ms)
+        if 0x1016 in node.object_dictionary:
+            sdo[0x1016][1].raw = (g.node_id << 16) | round(g.heartbeat_timeout_ms)
+        cpu = axis_cfg.counts_per_unit
+        sdo[0x6065].raw = round(axis_cfg.following_error_window * cpu)
+        sdo[0x607D][1].raw = round(axis_cfg.min * cpu)
+        sdo[0x607D][2].raw = round(axis_cfg.max * cpu)
+        node.pdo.read()
+        for maps, specs in ((node.rpdo.map, self.layout.rpdos), (node.tpdo.map, self.layout.tpdos)):
+            wanted = {spec.number: spec for spec in specs}
+            for number, pdo_map in maps.items():
+                spec = wanted.get(number)
+                pdo_map.clear()
+                if spec is not None:
+                    for index, subindex, bits in spec.objects:
+                        pdo_map.add_variable(index, subindex, bits)
+                    pdo_map.trans_type = spec.trans_type
+                pdo_map.enabled = spec is not None
+                pdo_map.save()
+        for pdo_map in node.tpdo.map.values():
+            pdo_map.callbacks.clear()  # a reconfiguration must not stack callbacks
+        node.setup_pdos(upload=False)
+        self._bind_cyclic(link)
+
+    def _bind_cyclic(self, link: AxisLink) -> None:
+        """Find the PDO variables the cycle writes and hook the feedback callbacks."""
+        node = link.node
+        link.target_var = node.rpdo_pointers[0x607A]
+        link.target_pdo = link.target_var.pdo_parent
+        control = node.rpdo_pointers[CONTROLWORD[0]].pdo_parent
+        link.control_pdo = None if control is link.target_pdo else control
+        link.control_sent = b""
+        callback = self._tpdo_cb(link)
+        for pdo_map in node.tpdo.map.values():
+            if pdo_map.enabled:
+                pdo_map.add_callback(callback)

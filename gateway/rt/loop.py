@@ -1,0 +1,480 @@
+"""The real-time loop: one CSP cycle, top to bottom, every cycle_ms.
+
+    next planned sample -> correction -> limit check -> RPDOs -> (deadline) SYNC -> feedback -> supervision
+
+- next planned sample: the playing plan's next sample (job or move) at the playback rate, or the
+  held position; an axis whose drive is not enabled is streamed its own actual position, so it
+  enables without a jump and a faulted drive is never pulled.
+- correction: vision corrections are folded into the plan by `gateway.trajectory.replan` in a worker
+  thread; the new plan is swapped in here, at a cycle boundary, and the active correction transform
+  is recorded with every cycle.
+- limit check: every axis value is finite and within [min, max], and the plan's sample
+  gateway.limit_margin_cycles ahead is too (a limit about to be crossed); a bad target never
+  reaches a drive.
+- RPDOs are written before the SYNC of their cycle; the SYNC is sent at the absolute deadline
+  (time.monotonic_ns; sleep to spin_us before it, then spin).
+- feedback: positions and statuswords from the TPDO callbacks; following error against the target
+  that was applied at the SYNC each TPDO answers.
+- supervision: see gateway.supervision; a fault starts a controlled stop of all axes along the
+  path (a playback-rate ramp), state FAULT with the cause, the job paused at a recorded index.
+
+Commands (start, pause, resume, abort, move) come from other threads and take the loop's lock
+briefly; planning never happens under it. Nothing in the cycle does SDO, I/O or large allocation.
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from gateway.config import AXIS_NAMES, CellConfig
+from gateway.master import Master
+from gateway.record import STATES, RunRecord
+from gateway.supervision import Fault, Supervisor
+
+from .clock import Clock, MonotonicClock, set_realtime
+from .motion import Playback, stop_cycles
+from .stats import CycleStats
+
+log = logging.getLogger(__name__)
+_STATE_INDEX = {s: i for i, s in enumerate(STATES)}
+_HIST = 8
+_SETTLE_S = 5.0
+
+
+class CommandError(ValueError):
+    """A command that does not apply in the current state; nothing was changed."""
+
+
+@dataclass
+class Job:
+    """A job: its plans played one after the other (e.g. approach, then the path)."""
+
+    name: str
+    plans: list
+    phase: int = 0
+    state: str = "running"
+    """running, pausing, paused, stopping, settling, completed, aborted, faulted."""
+    paused_at: dict | None = None
+    started: float = field(default_factory=time.time)
+    ended: float | None = None
+
+    def as_dict(self, playback: Playback | None) -> dict:
+        out = {
+            "name": self.name,
+            "state": self.state,
+            "phase": self.phase,
+            "phases": len(self.plans),
+            "paused_at": self.paused_at,
+            "started": self.started,
+            "ended": self.ended,
+        }
+        if playback is not None:
+            out.update(index=playback.u, samples=playback.n, progress=playback.progress)
+        return out
+
+
+class RtLoop:
+    """The gateway's cyclic CSP streaming for all axes (see the module docstring)."""
+
+    def __init__(
+        self,
+        cfg: CellConfig,
+        master: Master,
+        clock: Clock | None = None,
+        record: RunRecord | None = None,
+        on_event: Callable[..., None] | None = None,
+        feedback_wait_s: float = 0.05,
+    ):
+        self.cfg = cfg
+        self.master = master
+        self.clock = clock or MonotonicClock(int(cfg.gateway.spin_us * 1000))
+        self.record = record
+        self.on_event = on_event
+        self.period_ns = round(cfg.cycle_ms * 1e6)
+        self.cycle_s = cfg.cycle_s
+        axes = [cfg.axes[n] for n in AXIS_NAMES]
+        self.cpu = [a.counts_per_unit for a in axes]
+        self.lower = [a.min for a in axes]
+        self.upper = [a.max for a in axes]
+        self.amax = [a.amax for a in axes]
+        self.end_tol = [cfg.gateway.end_tolerance * a.following_error_window for a in axes]
+        self.supervisor = Supervisor(cfg)
+        self.stats = CycleStats()
+        self.feedback_wait_s = feedback_wait_s
+        self.lock = threading.RLock()
+        self.state = "DISABLED"
+        self.fault: Fault | None = None
+        self.job: Job | None = None
+        self.playback: Playback | None = None
+        self.pending: Playback | None = None
+        self.hold_q: list[float] = [0.0] * 5
+        self.enabled = [False] * 5
+        self.actual_q = [0.0] * 5
+        self.ferr = [0.0] * 5
+        self.cmd = [0] * 5
+        self.pose = [math.nan] * 5
+        self.correction = [0.0] * 6
+        self._hist = [[0] * 5 for _ in range(_HIST)]
+        self.cycle = 0
+        self.t0_ns: int | None = None
+        self.scheduling = ""
+        self._stop = threading.Event()
+        self._settle_cycles = 0
+        self._stop_recorded = False
+
+    # -- events --------------------------------------------------------------------------------
+    def event(self, kind: str, **fields) -> None:
+        """An event: to the run record, the log and the daemon's listener (never from hot code)."""
+        if self.record is not None:
+            self.record.event(kind, **fields)
+        log.info("%s %s", kind, fields)
+        if self.on_event is not None:
+            self.on_event(kind, **fields)
+
+    def _set_state(self, state: str, **why) -> None:
+        if state != self.state:
+            old, self.state = self.state, state
+            self.event("state", old=old, new=state, **why)
+
+    # -- running -------------------------------------------------------------------------------
+    def run(self, cycles: int | None = None, realtime: bool = True) -> None:
+        """Run cycles at absolute deadlines until stop() (or `cycles` cycles)."""
+        if realtime:
+            self.scheduling = set_realtime(self.cfg.gateway.rt_priority)
+            self.event("loop_start", scheduling=self.scheduling, cycle_ms=self.cfg.cycle_ms)
+        gc.collect()
+        gc.freeze()  # everything alive now is never scanned again
+        gc_was = gc.isenabled()
+        gc.disable()
+        try:
+            clock = self.clock
+            deadline = clock.now_ns() + self.period_ns
+            if self.t0_ns is None:
+                self.t0_ns = deadline
+            n = 0
+            while not self._stop.is_set() and (cycles is None or n < cycles):
+                deadline = self.run_cycle(deadline)
+                n += 1
+        finally:
+            if gc_was:
+                gc.enable()
+            gc.unfreeze()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run_cycle(self, deadline: int) -> int:
+        """One cycle whose SYNC is due at `deadline` (ns); returns the next cycle's deadline."""
+        clock, master = self.clock, self.master
+        start = clock.now_ns()
+        links = master.links
+        with self.lock:
+            # 1. next planned sample (job, move or hold) ----------------------------------------
+            for i, link in enumerate(links):
+                on = link.state == "OPERATION ENABLED"
+                if on and not self.enabled[i] and self.playback is None:
+                    self.hold_q[i] = link.actual / self.cpu[i]  # enable without a jump
+                self.enabled[i] = on
+            if self.state in ("DISABLED", "ENABLING") and all(self.enabled):
+                self._set_state("IDLE")
+            if self.pending is not None:  # 2. correction: the replanned plan, at a cycle boundary
+                self.playback, self.pending = self.pending, None
+            pb = self.playback
+            if pb is not None:
+                q, self.pose = pb.advance()
+                ahead = pb.sample(pb.u + self.cfg.gateway.limit_margin_cycles * pb.step * pb.rate)[0]
+            else:
+                q = ahead = self.hold_q
+            # 3. limit check: finite and inside every axis's travel, now and a few cycles ahead --
+            bad = self._limit_problem(q, ahead)
+            cmd = self.cmd
+            for i in range(5):
+                if not self.enabled[i]:
+                    cmd[i] = links[i].actual
+                elif bad is None:
+                    cmd[i] = round(q[i] * self.cpu[i])
+                # else: keep the last good target on this axis; the fault below stops the rest
+            self._advance_job()
+        # 4. RPDOs, before the SYNC ----------------------------------------------------------------
+        self._hist[(master.sync_count + 1) % _HIST] = list(cmd)
+        master.write_targets(cmd)
+        written = clock.now_ns()
+        late = written > deadline
+        clock.sleep_until(deadline)
+        # 5. SYNC ---------------------------------------------------------------------------------
+        master.sync()
+        sent = clock.now_ns()
+        # 6. feedback --------------------------------------------------------------------------
+        if clock.stepped:
+            master.wait_feedback(self.feedback_wait_s)
+        for i, link in enumerate(links):
+            self.actual_q[i] = link.actual / self.cpu[i]
+            applied = self._hist[(link.feedback_sync - 1) % _HIST][
+                i
+            ]  # a TPDO samples at its SYNC: the previous target
+            self.ferr[i] = (applied - link.actual) / self.cpu[i]
+        # 7. supervision ---------------------------------------------------------------------------
+        stats = self.stats
+        fault = bad or self.supervisor.check(
+            links, self.enabled, self.ferr, master.sync_count, stats.consecutive_overruns, not clock.stepped
+        )
+        if fault is not None:
+            self.on_fault(fault)
+        # statistics, record, next deadline ------------------------------------------------------
+        end = clock.now_ns()
+        nxt = deadline + self.period_ns
+        if late:
+            stats.late += 1
+        if end > nxt:
+            stats.overruns += 1
+            stats.consecutive_overruns += 1
+            skipped = (end - nxt) // self.period_ns
+            if skipped:
+                stats.missed += skipped
+                nxt += skipped * self.period_ns
+        else:
+            stats.consecutive_overruns = 0
+        stats.record(sent - deadline, end - start - (sent - written))
+        self._record(deadline, sent - deadline, end - start - (sent - written))
+        self.cycle += 1
+        return nxt
+
+    def _limit_problem(self, q, ahead) -> Fault | None:
+        for i in range(5):
+            v = q[i]
+            if not math.isfinite(v):
+                return Fault("limit", AXIS_NAMES[i], f"target of {AXIS_NAMES[i]} is not finite; not sent")
+            if not self.lower[i] <= v <= self.upper[i]:
+                return Fault(
+                    "limit",
+                    AXIS_NAMES[i],
+                    f"target {AXIS_NAMES[i]} = {v:.4f} is beyond "
+                    f"[{self.lower[i]:g}, {self.upper[i]:g}]; not sent",
+                )
+            if not self.lower[i] <= ahead[i] <= self.upper[i]:
+                return Fault(
+                    "limit",
+                    AXIS_NAMES[i],
+                    f"{AXIS_NAMES[i]} would cross its limit [{self.lower[i]:g}, {self.upper[i]:g}] within "
+                    f"{self.cfg.gateway.limit_margin_cycles} cycles (planned {ahead[i]:.4f})",
+                )
+        return None
+
+    def _record(self, deadline: int, jitter: int, busy: int) -> None:
+        rec = self.record
+        if rec is None:
+            return
+        row = rec.row()
+        row["t_s"] = (deadline - (self.t0_ns or deadline)) / 1e9
+        row["cycle"] = self.cycle
+        row["state"] = _STATE_INDEX[self.state]
+        row["job_index"] = self.playback.u if self.playback is not None else -1.0
+        row["pose"] = self.pose
+        row["correction"] = self.correction
+        row["cmd"] = self.cmd
+        row["actual"] = [link.actual for link in self.master.links]
+        row["ferr"] = self.ferr
+        row["jitter_us"] = jitter / 1000.0
+        row["busy_us"] = busy / 1000.0
+        rec.commit()
+
+    # -- job progress (under the lock, once per cycle) --------------------------------------------
+    def _advance_job(self) -> None:
+        pb, job = self.playback, self.job
+        if pb is None:
+            return
+        state = self.state
+        if state in ("PAUSING", "STOPPING", "FAULT") and pb.stopped:
+            self._stopped(pb, job)
+        elif state in ("RUNNING", "MOVING") and pb.done:
+            if job is not None and job.phase + 1 < len(job.plans):
+                job.phase += 1
+                self.playback = Playback(job.plans[job.phase], self.cycle_s, name=job.name)
+                self.event("job_phase", job=job.name, phase=job.phase)
+                return
+            final = pb.q[-1]
+            if all(abs(a - f) <= t for a, f, t in zip(self.actual_q, final, self.end_tol)):
+                self.hold_q = list(final)
+                self.playback = None
+                if job is not None:
+                    job.state, job.ended = "completed", time.time()
+                    self.event("job_end", job=job.name, result="completed", final_axes=self.actual_q[:])
+                self._set_state("IDLE", reason=f"{pb.name} completed")
+            else:
+                if job is not None:
+                    job.state = "settling"
+                self._settle_cycles += 1
+                if self._settle_cycles * self.cycle_s > _SETTLE_S:
+                    off = [f"{n} {a - f:+.4f}" for n, a, f in zip(AXIS_NAMES, self.actual_q, final)]
+                    self.on_fault(
+                        Fault(
+                            "following_error",
+                            None,
+                            f"{pb.name} did not settle at its end within {_SETTLE_S:g} s: {', '.join(off)}",
+                        )
+                    )
+
+    def _stopped(self, pb: Playback, job: Job | None) -> None:
+        q, _ = pb.sample(pb.u)
+        where = {"index": pb.u, "phase": job.phase if job else 0, "axes": dict(zip(AXIS_NAMES, q))}
+        if self.state == "STOPPING" or job is None:
+            self.hold_q = list(q)
+            self.playback = None
+            if job is not None:
+                job.state, job.ended, job.paused_at = "aborted", time.time(), where
+                self.event("job_end", job=job.name, result="aborted", at=where)
+            self._set_state("IDLE" if self.state != "FAULT" else "FAULT", reason="stopped")
+            return
+        if job is not None and not self._stop_recorded:
+            self._stop_recorded = True
+            job.state = "faulted" if self.state == "FAULT" else "paused"
+            job.paused_at = where
+            self.event(
+                "job_paused", job=job.name, at=where, fault=self.fault.as_dict() if self.fault else None
+            )
+        if self.state == "PAUSING":
+            self._set_state("PAUSED")
+
+    def _ramp_stop(self) -> None:
+        pb = self.playback
+        self._stop_recorded = False
+        if pb is not None and not pb.stopped:
+            n = stop_cycles(pb.velocity(), self.amax, self.cycle_s, self.cfg.gateway.stop_time_s)
+            pb.ramp_to(0.0, n)
+
+    def on_fault(self, fault: Fault) -> None:
+        """Controlled stop of all axes, state FAULT with the cause (first cause kept)."""
+        with self.lock:
+            if self.state == "FAULT":
+                return
+            self.fault = fault
+            if self.job is not None and self.playback is not None:
+                self.job.state = "faulted"
+            self._ramp_stop()
+            self._set_state("FAULT", cause=fault.as_dict())
+            if self.playback is None:
+                self.hold_q = [c / p for c, p in zip(self.cmd, self.cpu)]
+
+    # -- commands (any thread) ---------------------------------------------------------------------
+    def current_q(self) -> list[float]:
+        with self.lock:
+            return list(self.actual_q)
+
+    def start_job(self, job: Job) -> None:
+        with self.lock:
+            self._require("start a job", "IDLE")
+            self.job = job
+            self.playback = Playback(job.plans[0], self.cycle_s, name=job.name)
+            self._settle_cycles = 0
+            self._set_state("RUNNING", job=job.name)
+            self.event("job_start", job=job.name, phases=len(job.plans))
+
+    def move(self, plan, name: str = "move") -> None:
+        with self.lock:
+            self._require("move", "IDLE")
+            self.job = None
+            self.playback = Playback(plan, self.cycle_s, name=name)
+            self._set_state("MOVING", move=name)
+
+    def pause(self) -> None:
+        with self.lock:
+            self._require("pause", "RUNNING", "MOVING")
+            self._ramp_stop()
+            if self.job is not None:
+                self.job.state = "pausing"
+            self._set_state("PAUSING")
+
+    def resume(self) -> None:
+        with self.lock:
+            self._require("resume", "PAUSED")
+            pb = self.playback
+            if not all(self.enabled):
+                off = [n for n, e in zip(AXIS_NAMES, self.enabled) if not e]
+                raise CommandError(f"cannot resume: axes not enabled: {', '.join(off)}")
+            q, _ = pb.sample(pb.u)
+            for i, name in enumerate(AXIS_NAMES):
+                if abs(self.actual_q[i] - q[i]) > self.supervisor.window[i]:
+                    raise CommandError(
+                        f"cannot resume: {name} is {self.actual_q[i] - q[i]:+.4f} from the paused position"
+                    )
+            pb.ramp_to(
+                1.0,
+                stop_cycles(self._vmax_per_cycle(), self.amax, self.cycle_s, self.cfg.gateway.stop_time_s),
+            )
+            if self.job is not None:
+                self.job.state = "running"
+            self._set_state("RUNNING" if self.job is not None else "MOVING")
+
+    def abort(self) -> None:
+        with self.lock:
+            self._require("abort", "RUNNING", "MOVING", "PAUSING", "PAUSED")
+            if self.state == "PAUSED":
+                self._set_state("STOPPING")
+                self._stopped(self.playback, self.job)
+                return
+            self._ramp_stop()
+            self._set_state("STOPPING")
+
+    def clear_fault(self) -> None:
+        """After the daemon reset the drives: FAULT -> PAUSED (job paused) or IDLE."""
+        with self.lock:
+            self._require("reset", "FAULT")
+            if not all(self.enabled):
+                off = [n for n, e in zip(AXIS_NAMES, self.enabled) if not e]
+                raise CommandError(f"cannot clear the fault: axes not enabled: {', '.join(off)}")
+            self.fault = None
+            for link in self.master.links:
+                link.emergencies.clear()
+            pb = self.playback
+            if pb is not None:
+                if not pb.stopped:
+                    raise CommandError("cannot clear the fault while the stop ramp is still running")
+                if self.job is not None:
+                    self.job.state = "paused"
+                self._set_state("PAUSED", reason="fault reset")
+            else:
+                self.hold_q = list(self.actual_q)
+                self._set_state("IDLE", reason="fault reset")
+
+    def _vmax_per_cycle(self) -> list[float]:
+        return [self.cfg.axes[n].vmax * self.cycle_s for n in AXIS_NAMES]
+
+    def _require(self, what: str, *states: str) -> None:
+        if self.state not in states:
+            cause = f" ({self.fault.message})" if self.fault else ""
+            raise CommandError(f"cannot {what} in state {self.state}{cause}; needs {' or '.join(states)}")
+
+    # -- status ------------------------------------------------------------------------------
+    def snapshot(self) -> dict:
+        """State, axes, job, cycle statistics (for the status message)."""
+        with self.lock:
+            axes = {}
+            for i, (name, link) in enumerate(zip(AXIS_NAMES, self.master.links)):
+                axes[name] = {
+                    "node_id": link.node_id,
+                    "actual": self.actual_q[i],
+                    "target": self.cmd[i] / self.cpu[i],
+                    "actual_counts": link.actual,
+                    "target_counts": self.cmd[i],
+                    "following_error": self.ferr[i],
+                    "drive_state": link.state,
+                    "statusword": link.statusword,
+                    "nmt": link.nmt_state,
+                    "enabled": self.enabled[i],
+                }
+            job = self.job.as_dict(self.playback) if self.job is not None else None
+            return {
+                "state": self.state,
+                "fault": self.fault.as_dict() if self.fault else None,
+                "axes": axes,
+                "job": job,
+                "pose": [v if math.isfinite(v) else None for v in self.pose],
+                "correction": list(self.correction),
+                "cycle": {"count": self.cycle, "period_ms": self.cfg.cycle_ms, **self.stats.summary()},
+            }
