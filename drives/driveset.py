@@ -123,22 +123,26 @@ class DriveSet:
         words = line.split()
         if not words:
             return ""
-        cmd, args = words[0].lower(), words[1:]
         try:
-            if cmd == "status":
-                return json.dumps(self[args[0]].snapshot() if args else self.status())
-            if cmd not in _COMMANDS or len(args) != 2:
-                raise ValueError(
-                    f"unknown command {line.strip()!r}; use {'/'.join(_COMMANDS)} NODE VALUE or status [NODE]"
-                )
-            drive = self[args[0]]
-            sub, value = _COMMANDS[cmd](args[1])
+            if words[0].lower() == "status":
+                return json.dumps(self[words[1]].snapshot() if len(words) > 1 else self.status())
+            drive, sub, value = self.parse(line)
             drive.write(0x2000, sub, value)
         except (KeyError, ValueError, IndexError) as exc:
             return f"error: {exc.args[0] if exc.args else exc}"
         except canopen.sdo.SdoAbortedError as exc:
             return f"error: refused by node: {exc}"
-        return f"ok {cmd} {drive.node.id} {args[1]}"
+        return f"ok {line.strip()}"
+
+    def parse(self, line: str) -> tuple[SimDrive, int, int]:
+        """A fault-injection command as (drive, 0x2000 sub-index, value); ValueError/KeyError if bad."""
+        words = line.split()
+        if len(words) != 3 or words[0].lower() not in _COMMANDS:
+            raise ValueError(
+                f"unknown command {line.strip()!r}; use {'/'.join(_COMMANDS)} NODE VALUE or status [NODE]"
+            )
+        sub, value = _COMMANDS[words[0].lower()](words[2])
+        return self[words[1]], sub, value
 
 
 def _on_off(text: str) -> tuple[int, int]:

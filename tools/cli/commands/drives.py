@@ -1,0 +1,119 @@
+"""`cellgate drives`: the simulated CiA 402 drives of the configured cell as one process.
+
+All axes share one bus connection. The process prints one JSON line `{"ready": ...}` on stdout once
+every node has booted, then reads runtime-control commands from stdin, one per line (see
+`DriveSet.control`), answering each with one line; SIGTERM or SIGINT stops it cleanly (exit 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+
+from ..common import CliError, add_config, config_of, integer
+
+
+def _bus(text: str) -> tuple[str, str]:
+    iface, sep, channel = text.partition(":")
+    if not sep or iface not in ("virtual", "socketcan") or not channel:
+        raise argparse.ArgumentTypeError(
+            f"--bus takes INTERFACE:CHANNEL (virtual or socketcan), not {text!r}"
+        )
+    return iface, channel
+
+
+def _node_value(text: str) -> tuple[str, str]:
+    node, sep, value = text.partition(":")
+    if not sep or not node or not value:
+        raise argparse.ArgumentTypeError(f"expected NODE:VALUE, not {text!r}")
+    return node, value
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "drives",
+        help="run the simulated CiA 402 drives on the configured bus",
+        description="Simulated CiA 402 servo drives, one per configured axis, on one bus connection. "
+        "Runtime control on stdin: silence NODE on|off, delay NODE MS, drop NODE N|all|off, "
+        "fault NODE CODE, status [NODE] (NODE: node id or axis name).",
+    )
+    add_config(p)
+    p.add_argument("--bus", type=_bus, metavar="IFACE:CHANNEL", help="override can: e.g. socketcan:vcan0")
+    p.add_argument("--cycle-ms", type=float, metavar="MS", help="expected SYNC period (0x1006), ms")
+    p.add_argument(
+        "--heartbeat-ms", type=integer, metavar="MS", help="heartbeat producer period (0x1017), ms"
+    )
+    p.add_argument("--silence", action="append", default=[], metavar="NODE", help="start this node silenced")
+    p.add_argument("--delay-tpdo", action="append", default=[], type=_node_value, metavar="NODE:MS")
+    p.add_argument("--drop-tpdo", action="append", default=[], type=_node_value, metavar="NODE:N|all")
+    p.add_argument("--fault", action="append", default=[], type=_node_value, metavar="NODE:CODE")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from drives import DriveSet
+    from gateway.config import load_config
+
+    cfg = config_of(args)
+    overrides: dict = {}
+    if args.bus:
+        overrides["can"] = {"interface": args.bus[0], "channel": args.bus[1]}
+    if args.cycle_ms is not None:
+        overrides["cycle_ms"] = args.cycle_ms
+    if args.heartbeat_ms is not None:
+        overrides["drives"] = {"heartbeat_ms": args.heartbeat_ms}
+    if overrides:
+        cfg = load_config(args.config, overrides=overrides)
+    commands = [f"silence {n} on" for n in args.silence]
+    commands += [f"delay {n} {v}" for n, v in args.delay_tpdo]
+    commands += [f"drop {n} {v}" for n, v in args.drop_tpdo]
+    commands += [f"fault {n} {v}" for n, v in args.fault]
+
+    drives = DriveSet(cfg)
+    for line in commands:  # check them before touching the bus: bad flags are exit 2
+        _check(drives, line)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    drives.start()
+    try:
+        for line in commands:
+            drives.control(line)
+        print(
+            json.dumps(
+                {
+                    "ready": True,
+                    "bus": f"{cfg.can.interface}:{cfg.can.channel}",
+                    "nodes": {d.name: d.node.id for d in drives},
+                }
+            ),
+            flush=True,
+        )
+        threading.Thread(target=_serve_stdin, args=(drives, stop), daemon=True).start()
+        stop.wait()
+    finally:
+        drives.stop()
+    return 0
+
+
+def _check(drives, line: str) -> None:
+    try:
+        drives.parse(line)
+    except (KeyError, ValueError) as exc:
+        raise CliError(f"--{line.split()[0]}: {exc.args[0] if exc.args else exc}") from None
+
+
+def _serve_stdin(drives, stop: threading.Event) -> None:
+    """Runtime control: one command per stdin line, one reply line on stdout; `quit` stops."""
+    for line in sys.stdin:
+        if line.strip() in ("quit", "exit"):
+            break
+        reply = drives.control(line)
+        if reply:
+            print(reply, flush=True)
+    else:
+        return  # stdin closed (e.g. /dev/null under systemd): keep running until a signal
+    stop.set()
