@@ -84,11 +84,13 @@ class ToolFrameConfig(Section):
     """Pose of the tool frame (drilling tool and lasers, fixed to the cell) in the platform frame A.
 
     position_mm: tool origin in A, mm. rpy_deg: orientation R = RotZ(yaw) RotY(pitch) RotX(roll),
-    degrees (scipy `from_euler('xyz', [roll, pitch, yaw])`). The default points the drill down (-Z_A).
+    degrees (scipy `from_euler('xyz', [roll, pitch, yaw])`). The platform turns the panel only
+    about Y_A (pitch) and its own normal (yaw), so alignment needs the tool axis across both, i.e.
+    near +-X_A: the default drills along -X_A, 85 mm in front of the target at the home pose.
     """
 
-    position_mm: Vec3 = Field(default_factory=lambda: [1500.0, 0.0, 985.0])
-    rpy_deg: Vec3 = Field(default_factory=lambda: [180.0, 0.0, 0.0])
+    position_mm: Vec3 = Field(default_factory=lambda: [1585.0, 0.0, 900.0])
+    rpy_deg: Vec3 = Field(default_factory=lambda: [0.0, -90.0, 0.0])
 
 
 class AlignConfig(Section):
