@@ -9,6 +9,7 @@ from pydantic import Field
 from .base import PositiveFloat, Section
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+Fraction = Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)]
 
 
 class NacelleConfig(Section):
@@ -26,8 +27,15 @@ class TrajectoryConfig(Section):
 
     path: CSV file of the standard path in frame B (relative paths are relative to the config file).
     corridor_mm: largest distance the target may leave the Cartesian path, mm.
+    velocity_fraction, acceleration_fraction, jerk_fraction: share (0, 1] of each axis's vmax, amax,
+      jmax the offline plan may use; the rest is the authority kept for blending in online corrections.
+    max_duration_s: a plan longer than this is refused (limits too low for the path), s.
     """
 
     path: str
     corridor_mm: PositiveFloat = 0.5
     nacelle: NacelleConfig
+    velocity_fraction: Fraction = 0.9
+    acceleration_fraction: Fraction = 0.85
+    jerk_fraction: Fraction = 0.85
+    max_duration_s: PositiveFloat = 1800.0
