@@ -112,8 +112,9 @@ class PlanePose:
 
     def points(self, rho: np.ndarray, phi: np.ndarray) -> np.ndarray:
         """Camera-frame points (..., 3) at polar coordinates (rho mm, phi rad) on the target."""
-        c, s = np.cos(phi)[..., None], np.sin(phi)[..., None]
-        return self.X0 + rho[..., None] * (c * self.e1 + s * self.e2)
+        a = rho * np.cos(phi)
+        b = rho * np.sin(phi)
+        return np.stack([self.X0[i] + a * self.e1[i] + b * self.e2[i] for i in range(3)], axis=-1)
 
 
 def pose_to_plane(position_B: np.ndarray, R_BT: np.ndarray, cam: Camera) -> PlanePose:

@@ -1,0 +1,214 @@
+"""Stage 2, the paper's refinement (section 3.2, eqs. 11-12): TILT on the radially unfolded target.
+
+The image is unfolded about the current centre under the current perspective: sample points at
+polar coordinates (rho, phi) on the target plane are projected into the image, so row j of the
+unfolded matrix D is the radial grey profile at angle phi_j. At the true pose every row is the same
+profile (the rotational symmetry becomes a translational one) and D is low-rank; a wrong centre or
+tilt shifts the edges by an amount that varies with phi and raises the rank. We solve
+
+    min ||A||_* + lambda ||E||_1   s.t.   D(tau) + J dtau = A + E
+
+by the inexact augmented Lagrange multiplier method, linearized in the pose parameters tau
+(tilt about the two in-plane axes, centre shift in the image), and iterate the linearization
+(Zhang, Ganesh, Liang, Ma, TILT, IJCV 2012). Only bands around the ring edges are sampled: the flat
+bands carry no pose information, and this keeps D small (hundreds x tens) so each SVD is cheap.
+E absorbs occlusion and clutter; the fraction of samples it takes is reported.
+
+The depth (distance along the centre's ray) leaves the unfolded matrix exactly as low-rank (it only
+rescales rho), so TILT cannot see it: it is read afterwards from where the edges sit in the
+low-rank profile against the known ring radii.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Camera, PlanePose
+from .ellipse import bilinear
+from .target import RingTarget
+
+
+@dataclass
+class LowRankResult:
+    plane: PlanePose
+    iterations: int
+    converged: bool
+    step_px: float  # size of the last update (image pixels equivalent)
+    rank_residual: float  # ||D - A||_F / ||D||_F at the solution (noise + model error)
+    sparse_fraction: float  # share of samples the sparse term E took (occlusion, clutter)
+    valid_fraction: float  # share of samples that fell inside the image
+
+
+def perturbed(plane: PlanePose, p: np.ndarray, cam: Camera) -> PlanePose:
+    """Plane after tilting by p[0], p[1] (rad) about e1, e2 and moving the centre's image by
+    p[2], p[3] (px) at constant depth."""
+    w = p[0] * plane.e1 + p[1] * plane.e2
+    th = np.linalg.norm(w)
+    if th > 0:
+        k = w / th
+        Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        R = np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx
+    else:
+        R = np.eye(3)
+    z = plane.X0[2]
+    X0 = plane.X0 + np.array([p[2] * z / cam.fx, p[3] * z / cam.fy, 0.0])
+    return PlanePose(X0, R @ plane.n, R @ plane.e1, R @ plane.e2)
+
+
+class Unfolding:
+    """The polar sampling grid: bands of radii around each ring edge, at n_angles angles."""
+
+    def __init__(self, target: RingTarget, px_per_mm: float, n_angles: int, step_px: float = 0.7):
+        edges = target.edges
+        gaps = np.diff(np.concatenate([[0.0], edges, [target.plate_mm]]))
+        cols, band = [], []
+        for k, r in enumerate(edges):
+            w_px = float(np.clip(0.45 * px_per_mm * min(gaps[k], gaps[k + 1]), 1.5, 3.5))
+            off = np.arange(-w_px, w_px + 1e-9, step_px) / px_per_mm
+            cols.append(r + off)
+            band.append(np.full(off.size, k))
+        self.rho = np.concatenate(cols)
+        self.band = np.concatenate(band)
+        self.phi = np.linspace(0, 2 * np.pi, n_angles, endpoint=False)
+        self.R, self.PHI = np.meshgrid(self.rho, self.phi)
+
+    def pixels(self, plane: PlanePose, cam: Camera) -> np.ndarray:
+        return cam.project(plane.points(self.R, self.PHI))
+
+
+def _sample(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    return bilinear(img, uv[..., 0], uv[..., 1])
+
+
+def _svt(X: np.ndarray, tau: float) -> np.ndarray:
+    """Singular value thresholding. X is tall and narrow (angles x radii), so the SVD is taken
+    through the small Gram matrix X^T X: several times faster than a full SVD here."""
+    w, V = np.linalg.eigh(X.T @ X)
+    s = np.sqrt(np.maximum(w, 0.0))
+    keep = s > tau
+    if not np.any(keep):
+        return np.zeros_like(X)
+    Vk = V[:, keep]
+    return (X @ Vk) * (1.0 - tau / s[keep]) @ Vk.T
+
+
+def _shrink(X: np.ndarray, tau: float) -> np.ndarray:
+    return np.sign(X) * np.maximum(np.abs(X) - tau, 0.0)
+
+
+def inexact_alm(D: np.ndarray, J: np.ndarray, lam: float, max_iter: int = 60, tol: float = 1e-6):
+    """One linearized TILT step: A (low-rank), E (sparse), dp with D + J dp = A + E (J: (m*n, p))."""
+    m, n = D.shape
+    Jpinv = np.linalg.pinv(J)
+    Y = np.zeros_like(D)
+    E = np.zeros_like(D)
+    dp = np.zeros(J.shape[1])
+    mu = 1.25 / np.linalg.norm(D, 2)
+    rho = 1.8
+    nD = np.linalg.norm(D)
+    A = D
+    for _ in range(max_iter):
+        Dt = D + (J @ dp).reshape(m, n)
+        A = _svt(Dt - E + Y / mu, 1.0 / mu)
+        E = _shrink(Dt - A + Y / mu, lam / mu)
+        dp = Jpinv @ (A + E - D - Y / mu).ravel()
+        R = D + (J @ dp).reshape(m, n) - A - E
+        Y += mu * R
+        mu *= rho
+        if np.linalg.norm(R) < tol * nD:
+            break
+    return A, E, dp
+
+
+def refine(
+    img: np.ndarray,
+    plane: PlanePose,
+    target: RingTarget,
+    cam: Camera,
+    n_angles: int = 360,
+    max_outer: int = 8,
+    tol_px: float = 2e-3,
+    inner_iter: int = 60,
+) -> LowRankResult:
+    """Iterate linearized TILT from `plane` (e.g. the ellipse estimate or the previous frame)."""
+    eps = np.array([1e-5, 1e-5, 1e-3, 1e-3])
+    # A warm start (tracking) may have a stale depth: put the edges back inside their bands first.
+    for _ in range(3):
+        z = plane.X0[2]
+        plane = _depth_from_profile(img, plane, target, cam, n_angles)
+        if abs(plane.X0[2] / z - 1.0) < 1e-3:
+            break
+    step = np.inf
+    it = 0
+    A = E = D = None
+    while it < max_outer:
+        it += 1
+        px_per_mm = cam.fx / plane.X0[2]
+        grid = Unfolding(target, px_per_mm, n_angles)
+        uv = grid.pixels(plane, cam)
+        D = _sample(img, uv)
+        valid = np.isfinite(D)
+        if valid.mean() < 0.5:
+            break
+        # Image gradient at the samples (central differences), chained with d(uv)/dp.
+        dx, dy = np.array([1.0, 0.0]), np.array([0.0, 1.0])
+        gx = 0.5 * (_sample(img, uv + dx) - _sample(img, uv - dx))
+        gy = 0.5 * (_sample(img, uv + dy) - _sample(img, uv - dy))
+        J = np.empty((*D.shape, 4))
+        for i in range(4):
+            dp = np.zeros(4)
+            dp[i] = eps[i]
+            duv = (grid.pixels(perturbed(plane, dp, cam), cam) - uv) / eps[i]
+            J[..., i] = gx * duv[..., 0] + gy * duv[..., 1]
+        # Samples off the image: fill with the column mean, leave them to the sparse term.
+        colmean = np.nanmean(np.where(valid, D, np.nan), axis=0)
+        D = np.where(valid, D, colmean[None, :])
+        J = np.where(valid[..., None], np.nan_to_num(J), 0.0)
+        # TILT's normalization (D / ||D||_F, and its Jacobian) so shrinking contrast is no solution.
+        nD = np.linalg.norm(D)
+        Dn = D / nD
+        Jf = J.reshape(-1, 4) / nD
+        Jf = Jf - np.outer(Dn.ravel(), Dn.ravel() @ Jf)
+        # Parameter scaling: tilt in rad is ~ r px per rad, centre in px.
+        scale = np.array([px_per_mm * target.edges[-1]] * 2 + [1.0, 1.0])
+        lam = 1.0 / np.sqrt(max(D.shape))
+        A, E, dq = inexact_alm(Dn, Jf / scale, lam, max_iter=inner_iter)
+        dp = dq / scale
+        plane = perturbed(plane, dp, cam)
+        step = float(np.max(np.abs(dq)))
+        if step < tol_px:
+            break
+    if D is None or A is None:
+        raise ValueError("refinement could not sample the target (off the image)")
+    plane = _depth_from_profile(img, plane, target, cam, n_angles)
+    resid = float(np.linalg.norm(Dn - A) / np.linalg.norm(Dn))
+    # Occluded or cluttered samples: errors of a good part of the ring contrast.
+    contrast = float(np.ptp(A.mean(axis=0)))
+    sparse = float(np.mean(np.abs(E) > 0.25 * contrast))
+    return LowRankResult(plane, it, step < tol_px, step, resid, sparse, float(valid.mean()))
+
+
+def _depth_from_profile(img, plane: PlanePose, target: RingTarget, cam: Camera, n_angles: int) -> PlanePose:
+    """Rescale the depth so the edges of the mean unfolded profile sit at the known ring radii."""
+    px_per_mm = cam.fx / plane.X0[2]
+    grid = Unfolding(target, px_per_mm, n_angles, step_px=0.5)
+    D = _sample(img, grid.pixels(plane, cam))
+    prof = np.nanmedian(D, axis=0)
+    ratios, weights = [], []
+    for k, r in enumerate(target.edges):
+        sel = grid.band == k
+        rho, p = grid.rho[sel], prof[sel]
+        lo, hi = p[:3].mean(), p[-3:].mean()
+        if not np.isfinite(lo + hi) or abs(hi - lo) < 25:
+            continue
+        frac = (p - lo) / (hi - lo)
+        d = rho[1] - rho[0]
+        edge = rho[-1] + 0.5 * d - np.sum(frac) * d
+        ratios.append(r / edge)
+        weights.append(r**2)
+    if not ratios:
+        return plane
+    f = float(np.average(ratios, weights=weights))
+    return PlanePose(plane.X0 * f, plane.n, plane.e1, plane.e2)

@@ -1,0 +1,199 @@
+"""The staged pose measurement: fast ellipse estimate -> low-rank refinement (or tracking).
+
+`measure(img)` returns a PoseResult, never raises for a bad image: an image without a usable
+target is `valid = False` with a one-line `reason`, and no pose is guessed (position/rpy None).
+The pose is the target's in frame B; roll about the target's own axis is not measurable from a
+rotationally symmetric target and is reported as None.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from gateway.config import CellConfig
+
+from .camera import Camera, PlanePose, plane_to_pose_B
+from .ellipse import TargetNotFound, estimate
+from .lowrank import refine
+from .target import RingTarget
+
+# Acceptance thresholds (why: beyond these the image is not the target we know).
+MIN_VISIBLE = 0.7  # share of the ring-edge profiles that must be found (occlusion)
+MAX_EDGE_RMS_PX = 0.3  # RMS distance of edge points to their conics
+MAX_RANK_RESIDUAL = 0.05  # ||D - A|| / ||D|| of the unfolded matrix
+MAX_REFINE_JUMP_PX = 3.0  # refinement moving the centre further than this from stage 1: rejected
+MAX_REFINE_JUMP_DEG = 1.0
+
+
+@dataclass
+class PoseResult:
+    valid: bool
+    stage: str  # "ellipse", "lowrank", "track" or "none"
+    reason: str = ""
+    position_mm: list[float] | None = None
+    rpy_deg: list[float | None] | None = None
+    residual: float | None = None  # stage 1: edge RMS px; stage 2/3: relative rank residual
+    centre_px: list[float] | None = None
+    plane: PlanePose | None = field(default=None, repr=False)
+    timing_ms: dict[str, float] = field(default_factory=dict)
+    details: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "position_mm": self.position_mm,
+            "rpy_deg": self.rpy_deg,
+            "valid": self.valid,
+            "stage": self.stage,
+            "reason": self.reason,
+            "residual": self.residual,
+            "centre_px": self.centre_px,
+            "timing_ms": {k: round(v, 3) for k, v in self.timing_ms.items()},
+            **self.details,
+        }
+
+
+def invalid(reason: str, **timing: float) -> PoseResult:
+    return PoseResult(False, "none", reason, timing_ms=dict(timing))
+
+
+class PoseMeter:
+    """Measures the target pose in images of one camera; keeps the last pose for tracking."""
+
+    def __init__(self, camera: Camera, target: RingTarget, n_angles: int = 256, track_angles: int = 128):
+        self.camera = camera
+        self.target = target
+        self.n_angles = n_angles
+        self.track_angles = track_angles
+        self.last: PlanePose | None = None
+
+    @classmethod
+    def from_config(cls, cfg: CellConfig) -> PoseMeter:
+        return cls(Camera.from_config(cfg), RingTarget.from_config(cfg))
+
+    def _result(self, plane: PlanePose, stage: str, residual: float, **extra) -> PoseResult:
+        position, pitch, yaw = plane_to_pose_B(plane, self.camera)
+        return PoseResult(
+            True,
+            stage,
+            position_mm=[float(v) for v in position],
+            rpy_deg=[None, pitch, yaw],
+            residual=residual,
+            centre_px=[float(v) for v in self.camera.project(plane.X0)],
+            plane=plane,
+            **extra,
+        )
+
+    def check_image(self, img: Any) -> str | None:
+        """Why the image cannot be measured, or None."""
+        cam = self.camera
+        if not isinstance(img, np.ndarray) or img.ndim != 2:
+            shape = getattr(img, "shape", None)
+            return f"image must be a 2-D grayscale array, got {type(img).__name__} {shape}"
+        if img.shape != (cam.height, cam.width):
+            return f"image is {img.shape[1]}x{img.shape[0]} px, the camera is {cam.width}x{cam.height}"
+        if img.dtype != np.uint8:
+            return f"image must be 8-bit, got {img.dtype}"
+        if int(img.max()) - int(img.min()) < 30:
+            return "image is empty (no contrast)"
+        return None
+
+    def _plate_inside(self, plane: PlanePose) -> bool:
+        phi = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+        uv = self.camera.project(plane.points(np.full_like(phi, self.target.edges[-1]), phi))
+        m = 3.0
+        return bool(
+            np.all((uv[:, 0] > m) & (uv[:, 1] > m))
+            and np.all((uv[:, 0] < self.camera.width - 1 - m) & (uv[:, 1] < self.camera.height - 1 - m))
+        )
+
+    def measure(self, img: Any, refine_stage: bool = True) -> PoseResult:
+        """Full solve: stage 1 (ellipses, conic pose) then stage 2 (low-rank refinement)."""
+        t0 = time.perf_counter()
+        why = self.check_image(img)
+        if why:
+            return invalid(why)
+        try:
+            est = estimate(img, self.target, self.camera)
+        except TargetNotFound as exc:
+            self.last = None
+            return invalid(str(exc), ellipse=1e3 * (time.perf_counter() - t0))
+        t1 = time.perf_counter()
+        timing = {"ellipse": 1e3 * (t1 - t0)}
+        if not self._plate_inside(est.plane):
+            self.last = None
+            return invalid("target cut off by the image border", **timing)
+        if est.visible_fraction < MIN_VISIBLE:
+            self.last = None
+            return invalid(
+                f"target occluded: only {100 * est.visible_fraction:.0f}% of ring edges visible", **timing
+            )
+        if est.residual_px > MAX_EDGE_RMS_PX:
+            self.last = None
+            return invalid(f"ring edges do not fit ellipses (RMS {est.residual_px:.2f} px)", **timing)
+        details = {
+            "edges_used": len(est.edges),
+            "visible_fraction": round(est.visible_fraction, 4),
+            "ellipse_centre_uncorrected_px": [float(v) for v in est.naive_centre_px],
+        }
+        stage1 = self._result(est.plane, "ellipse", est.residual_px, timing_ms=timing, details=details)
+        if not refine_stage:
+            self.last = est.plane
+            return stage1
+        lr = refine(img, est.plane, self.target, self.camera, n_angles=self.n_angles)
+        timing["lowrank"] = 1e3 * (time.perf_counter() - t1)
+        details |= {"iterations": lr.iterations, "sparse_fraction": round(lr.sparse_fraction, 4)}
+        jump_px = float(np.linalg.norm(self.camera.project(lr.plane.X0) - self.camera.project(est.plane.X0)))
+        jump_deg = float(np.degrees(np.arccos(np.clip(lr.plane.n @ est.plane.n, -1, 1))))
+        if (
+            not lr.converged
+            or lr.rank_residual > MAX_RANK_RESIDUAL
+            or jump_px > MAX_REFINE_JUMP_PX
+            or (jump_deg > MAX_REFINE_JUMP_DEG)
+        ):
+            stage1.reason = (
+                f"low-rank refinement rejected (converged={lr.converged}, residual {lr.rank_residual:.3f}, "
+                f"moved {jump_px:.2f} px / {jump_deg:.2f} deg); ellipse estimate reported"
+            )
+            self.last = est.plane
+            return stage1
+        self.last = lr.plane
+        return self._result(lr.plane, "lowrank", lr.rank_residual, timing_ms=timing, details=details)
+
+    def track(self, img: Any) -> PoseResult:
+        """Tracking: refine from the previous frame's pose (no detection); full solve if none or lost."""
+        if self.last is None:
+            return self.measure(img)
+        t0 = time.perf_counter()
+        why = self.check_image(img)
+        if why:
+            return invalid(why)
+        try:
+            lr = refine(
+                img,
+                self.last,
+                self.target,
+                self.camera,
+                n_angles=self.track_angles,
+                max_outer=1,
+                inner_iter=12,
+                tol_px=0.01,
+            )
+        except ValueError:
+            lr = None
+        dt = 1e3 * (time.perf_counter() - t0)
+        if lr is None or lr.rank_residual > MAX_RANK_RESIDUAL or not self._plate_inside(lr.plane):
+            result = self.measure(img)
+            result.details["track_lost"] = True
+            return result
+        self.last = lr.plane
+        return self._result(
+            lr.plane,
+            "track",
+            lr.rank_residual,
+            timing_ms={"track": dt},
+            details={"iterations": lr.iterations, "sparse_fraction": round(lr.sparse_fraction, 4)},
+        )
