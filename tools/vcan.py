@@ -53,7 +53,7 @@ mount -t proc proc /proc; mount -t sysfs sys /sys; mount -t tmpfs tmp /run
 mount -t tmpfs tmp /dev/shm
 K=$(uname -r); mkdir -p /lib/modules/$K
 mount --bind /usr/lib/uml/modules/$K /lib/modules/$K
-modprobe vcan && modprobe can-raw
+modprobe vcan && modprobe can-raw && modprobe can-bcm
 ip link add dev vcan0 type vcan && ip link set vcan0 txqueuelen 1000 && ip link set up vcan0
 ip link set lo up
 sh {job} >{out} 2>{err} </dev/null; echo "JOB_RC=$?" >{rc}.tmp; mv {rc}.tmp {rc}
