@@ -12,6 +12,8 @@ class CorrectionConfig(Section):
     max_step_mm, max_step_deg: largest correction accepted from one measurement.
     max_total_mm, max_total_deg: largest accumulated correction.
     max_age_s: measurements older than this (by their stamp) are rejected as stale.
+    max_future_s: measurements stamped further than this after "now" are rejected (clock trouble), s.
+    max_jump_mm, max_jump_deg: a deviation beyond these is implausible (a wrong detection) and rejected.
     """
 
     threshold_mm: PositiveFloat = 0.2
@@ -21,3 +23,6 @@ class CorrectionConfig(Section):
     max_total_mm: PositiveFloat = 15.0
     max_total_deg: PositiveFloat = 1.0
     max_age_s: PositiveFloat = 0.5
+    max_future_s: PositiveFloat = 0.05
+    max_jump_mm: PositiveFloat = 25.0
+    max_jump_deg: PositiveFloat = 2.0

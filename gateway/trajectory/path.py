@@ -167,12 +167,22 @@ def apply_transform(T: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.nda
     R = T[:3, :3]
     th, ps = np.radians(pose[:, 3]), np.radians(pose[:, 4])
     ct, st, cp, sp = np.cos(th), np.sin(th), np.cos(ps), np.sin(ps)
-    d = np.column_stack([ct * cp, sp, -st * cp]) @ R.T
-    e = np.column_stack([-ct * sp, cp, st * sp]) @ R.T
-    yaw = np.arcsin(np.clip(d[:, 1], -1.0, 1.0))
-    pitch = np.arctan2(-d[:, 2], d[:, 0])
+    d = _rotate(R, ct * cp, sp, -st * cp)
+    e = _rotate(R, -ct * sp, cp, st * sp)
+    yaw = np.arcsin(np.clip(d[1], -1.0, 1.0))
+    pitch = np.arctan2(-d[2], d[0])
     ct, st, cp, sp = np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
-    y_platform = np.column_stack([-ct * sp, cp, st * sp])
-    roll = np.arctan2((np.cross(y_platform, e) * d).sum(axis=1), (y_platform * e).sum(axis=1))
-    moved = np.column_stack([pose[:, :3] @ R.T + T[:3, 3], np.degrees(pitch), np.degrees(yaw)])
+    y = (-ct * sp, cp, st * sp)  # the platform's y axis at the new pitch and yaw
+    cross_dot_d = (y[1] * e[2] - y[2] * e[1]) * d[0] + (y[2] * e[0] - y[0] * e[2]) * d[1]
+    cross_dot_d += (y[0] * e[1] - y[1] * e[0]) * d[2]
+    roll = np.arctan2(cross_dot_d, y[0] * e[0] + y[1] * e[1] + y[2] * e[2])
+    moved = np.empty_like(pose)
+    moved[:, :3] = pose[:, :3] @ R.T + T[:3, 3]
+    moved[:, 3] = np.degrees(pitch)
+    moved[:, 4] = np.degrees(yaw)
     return moved, np.degrees(roll)
+
+
+def _rotate(R: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Components of R @ (x, y, z) for component arrays."""
+    return tuple(R[i, 0] * x + R[i, 1] * y + R[i, 2] * z for i in range(3))

@@ -75,7 +75,7 @@ def replan(plan: Plan, index: int, correction) -> Plan:
     platform = plan.platform
     q_old = plan.q[index:]
     new_pose, roll = apply_transform(T, plan.pose[index:])
-    q_new = platform.inverse(new_pose)
+    q_new = platform.inverse(new_pose, check_limits=False)  # make_plan checks the travel of the result
     path, path_roll = apply_transform(T, plan.path)
     before = plan.q[max(0, index - 3) : index]
     before = np.concatenate([np.repeat(plan.q[:1], 3 - len(before), axis=0), before])
