@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import Field, field_validator
 
@@ -17,6 +17,10 @@ class CameraConfig(Section):
     fx, fy: focal lengths, px. cx, cy: principal point, px. width, height: image size, px.
     distance_mm: camera position on the nacelle axis, x in frame B, mm (it looks along -X_B).
     distortion: optional OpenCV distortion coefficients [k1, k2, p1, p2, k3].
+    rate_hz: frame rate of the (simulated) camera, frames/s; the service must keep up with it.
+    encoding: how the simulator sends frames on `camera/image`: "mono8" (raw bytes) or "png".
+    full_solve_every: the service re-runs the full solve (detection, ellipses, low-rank) every this
+      many frames and whenever tracking is lost; in between it tracks from the previous frame.
     """
 
     fx: PositiveFloat
@@ -27,6 +31,9 @@ class CameraConfig(Section):
     height: Annotated[int, Field(ge=16, le=20000)]
     distance_mm: PositiveFloat
     distortion: Annotated[list[Finite], Field(min_length=4, max_length=8)] | None = None
+    rate_hz: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False)] = 10.0
+    encoding: Literal["mono8", "png"] = "mono8"
+    full_solve_every: Annotated[int, Field(ge=1, le=100000)] = 50
 
 
 class TargetConfig(Section):
