@@ -56,7 +56,7 @@ class NormalValidityConfig(Section):
     max_tilt_deg: largest tilt between +Z_tool and the normal that is still trusted, degrees.
     """
 
-    max_residual_mm: PositiveFloat = 0.01
+    max_residual_mm: PositiveFloat = 0.02
     max_tilt_deg: PositiveFloat = 15.0
 
 

@@ -67,8 +67,8 @@ class Calibration:
                     "direction": [float(v) for v in u],
                     "rms_mm": f.rms_mm,
                     "max_residual_mm": f.max_residual_mm,
-                    "spot_sigma_mm": f.spot_sigma_mm,
-                    "direction_sigma_deg": f.direction_sigma_deg,
+                    "spot_sigma_mm": _none_if_nan(f.spot_sigma_mm),
+                    "direction_sigma_deg": _none_if_nan(f.direction_sigma_deg),
                 }
                 for o, u, f in zip(self.sensors.origins, self.sensors.directions, self.fits)
             ],
@@ -78,6 +78,10 @@ class Calibration:
             "poses": self.poses,
             "range_mm": [float(v) for v in self.sensors.range_mm],
         }
+
+
+def _none_if_nan(v: float) -> float | None:
+    return None if math.isnan(v) else v
 
 
 def calibrate(

@@ -74,17 +74,29 @@ def plan_poses(
     count: int = 30,
     tilt_max_deg: float = 20.0,
     noise_mm: float = 0.005,
-    working_readings=None,
+    working_standoff_mm: float | None = None,
+    near_share: float = 0.5,
 ) -> Plan:
-    """`count` plate poses for the nominal `sensors`, with the predicted quality at plane noise noise_mm."""
+    """`count` plate poses for the nominal `sensors`, with the predicted quality at plane noise noise_mm.
+
+    A share `near_share` of the poses sits within 5 mm of the working stand-off, the rest spans the
+    feasible range: the spot at the working stand-off is then interpolated, not extrapolated (its
+    variance falls roughly as 1/share), while the spread still fixes the beam direction.
+    """
     if count < 6:
         raise ValueError(f"a calibration needs at least 6 poses, asked for {count}")
     lo, hi = feasible_standoff(sensors, tilt_max_deg)
+    work = 0.5 * (lo + hi) if working_standoff_mm is None else float(np.clip(working_standoff_mm, lo, hi))
+    band = (max(lo, work - 5.0), min(hi, work + 5.0))
     poses = []
     for k in range(count):
         tilt = tilt_max_deg * ((k + 0.5) / count) ** 0.25  # most poses near full tilt
         az = (k * _GOLDEN_ANGLE_DEG) % 360.0
-        z = lo + (hi - lo) * ((0.5 + k * _PLASTIC) % 1.0)
+        u = (0.5 + k * _PLASTIC) % 1.0
+        if u < near_share:
+            z = band[0] + (band[1] - band[0]) * u / near_share
+        else:
+            z = lo + (hi - lo) * (u - near_share) / (1.0 - near_share)
         poses.append(
             PlatePose(
                 float(tilt), float(az), float(z), tuple(float(v) for v in _readings(sensors, z, tilt, az))
@@ -92,8 +104,7 @@ def plan_poses(
         )
     normals = np.array([p.surface().rotation.apply([0.0, 0.0, 1.0]) for p in poses])
     readings = np.array([p.readings_mm for p in poses])
-    lw = readings.mean(axis=0) if working_readings is None else np.asarray(working_readings, float)
-    spot, direction = predicted_sigmas(normals, readings, noise_mm, lw)
+    spot, direction = predicted_sigmas(normals, readings, noise_mm, _readings(sensors, work, 0.0, 0.0))
     cond = max(_condition(normals, readings[:, i]) for i in range(sensors.count))
     return Plan(tuple(poses), float(cond), float(spot.max()), float(direction.max()))
 
