@@ -90,6 +90,8 @@ class AxisLink:
     target_pdo: object = None
     control_pdo: object = None
     control_sent: bytes = b""
+    active: bool = True
+    """False while the node is being (re)configured: the cycle sends it nothing."""
 
     @property
     def node_id(self) -> int:
@@ -245,6 +247,8 @@ class Master:
     def write_targets(self, counts) -> None:
         """Target positions into the RPDOs and send them (the controlword PDO only when it changed)."""
         for link, value in zip(self.links, counts):
+            if not link.active:
+                continue
             link.target_var.raw = value
             link.target_pdo.transmit()
             if link.control_pdo is not None:
@@ -259,11 +263,16 @@ class Master:
         self.network.send_message(0x80, b"")
 
     def wait_feedback(self, timeout_s: float) -> bool:
-        """Block until every node has answered the last SYNC (only for a stepped clock)."""
+        """Block until every node that answered the previous SYNC has answered the last one.
+
+        Only for a stepped clock: a silent node is waited for once, then no more, so the other
+        drives keep getting their SYNC in time.
+        """
         target = self.sync_count
+        waiting = [link for link in self.links if link.feedback_sync >= target - 1]
         with self._feedback:
             return self._feedback.wait_for(
-                lambda: all(link.feedback_sync >= target for link in self.links), timeout_s
+                lambda: all(link.feedback_sync >= target for link in waiting), timeout_s
             )
 
     # -- callbacks (CAN notifier thread) ------------------------------------------------------

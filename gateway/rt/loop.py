@@ -33,12 +33,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from gateway.config import AXIS_NAMES, CellConfig
+from gateway.kinematics import PosePlatform
 from gateway.master import Master
 from gateway.record import STATES, RunRecord
 from gateway.supervision import Fault, Supervisor
 
 from .clock import Clock, MonotonicClock, set_realtime
-from .motion import Playback, stop_cycles
+from .motion import Playback, joint_move, stop_cycles
 from .stats import CycleStats
 
 log = logging.getLogger(__name__)
@@ -57,6 +58,7 @@ class Job:
 
     name: str
     plans: list
+    id: int = 0
     phase: int = 0
     state: str = "running"
     """running, pausing, paused, stopping, settling, completed, aborted, faulted."""
@@ -66,6 +68,7 @@ class Job:
 
     def as_dict(self, playback: Playback | None) -> dict:
         out = {
+            "id": self.id,
             "name": self.name,
             "state": self.state,
             "phase": self.phase,
@@ -89,7 +92,7 @@ class RtLoop:
         clock: Clock | None = None,
         record: RunRecord | None = None,
         on_event: Callable[..., None] | None = None,
-        feedback_wait_s: float = 0.05,
+        feedback_wait_s: float = 0.01,
     ):
         self.cfg = cfg
         self.master = master
@@ -115,6 +118,10 @@ class RtLoop:
         self.pending: Playback | None = None
         self.hold_q: list[float] = [0.0] * 5
         self.enabled = [False] * 5
+        self.override: list[float | None] = [None] * 5
+        """Per-axis hold while a playback is paused: an axis re-enabled after a fault stays put."""
+        self._rejoin_to: Playback | None = None
+        self.platform = PosePlatform.from_config(cfg)
         self.actual_q = [0.0] * 5
         self.ferr = [0.0] * 5
         self.cmd = [0] * 5
@@ -133,7 +140,7 @@ class RtLoop:
         """An event: to the run record, the log and the daemon's listener (never from hot code)."""
         if self.record is not None:
             self.record.event(kind, **fields)
-        log.info("%s %s", kind, fields)
+        log.info(kind, extra={"fields": fields})
         if self.on_event is not None:
             self.on_event(kind, **fields)
 
@@ -178,8 +185,11 @@ class RtLoop:
             # 1. next planned sample (job, move or hold) ----------------------------------------
             for i, link in enumerate(links):
                 on = link.state == "OPERATION ENABLED"
-                if on and not self.enabled[i] and self.playback is None:
-                    self.hold_q[i] = link.actual / self.cpu[i]  # enable without a jump
+                if on and not self.enabled[i]:  # enable without a jump: hold where it is
+                    if self.playback is None:
+                        self.hold_q[i] = link.actual / self.cpu[i]
+                    else:
+                        self.override[i] = link.actual / self.cpu[i]
                 self.enabled[i] = on
             if self.state in ("DISABLED", "ENABLING") and all(self.enabled):
                 self._set_state("IDLE")
@@ -198,7 +208,8 @@ class RtLoop:
                 if not self.enabled[i]:
                     cmd[i] = links[i].actual
                 elif bad is None:
-                    cmd[i] = round(q[i] * self.cpu[i])
+                    held = self.override[i]
+                    cmd[i] = round((q[i] if held is None else held) * self.cpu[i])
                 # else: keep the last good target on this axis; the fault below stops the rest
             self._advance_job()
         # 4. RPDOs, before the SYNC ----------------------------------------------------------------
@@ -293,6 +304,10 @@ class RtLoop:
         if state in ("PAUSING", "STOPPING", "FAULT") and pb.stopped:
             self._stopped(pb, job)
         elif state in ("RUNNING", "MOVING") and pb.done:
+            if self._rejoin_to is not None:  # back on the paused path: continue it
+                self.playback, self._rejoin_to = self._rejoin_to, None
+                self.playback.ramp_to(1.0, self._start_cycles())
+                return
             if job is not None and job.phase + 1 < len(job.plans):
                 job.phase += 1
                 self.playback = Playback(job.plans[job.phase], self.cycle_s, name=job.name)
@@ -324,8 +339,9 @@ class RtLoop:
         q, _ = pb.sample(pb.u)
         where = {"index": pb.u, "phase": job.phase if job else 0, "axes": dict(zip(AXIS_NAMES, q))}
         if self.state == "STOPPING" or job is None:
-            self.hold_q = list(q)
-            self.playback = None
+            self.hold_q = [q[i] if h is None else h for i, h in enumerate(self.override)]
+            self.playback = self._rejoin_to = None
+            self.override = [None] * 5
             if job is not None:
                 job.state, job.ended, job.paused_at = "aborted", time.time(), where
                 self.event("job_end", job=job.name, result="aborted", at=where)
@@ -391,25 +407,31 @@ class RtLoop:
             self._set_state("PAUSING")
 
     def resume(self) -> None:
+        """Continue a paused job or move; if an axis is off the paused point, first rejoin it."""
         with self.lock:
             self._require("resume", "PAUSED")
-            pb = self.playback
             if not all(self.enabled):
                 off = [n for n, e in zip(AXIS_NAMES, self.enabled) if not e]
                 raise CommandError(f"cannot resume: axes not enabled: {', '.join(off)}")
-            q, _ = pb.sample(pb.u)
-            for i, name in enumerate(AXIS_NAMES):
-                if abs(self.actual_q[i] - q[i]) > self.supervisor.window[i]:
-                    raise CommandError(
-                        f"cannot resume: {name} is {self.actual_q[i] - q[i]:+.4f} from the paused position"
-                    )
-            pb.ramp_to(
-                1.0,
-                stop_cycles(self._vmax_per_cycle(), self.amax, self.cycle_s, self.cfg.gateway.stop_time_s),
-            )
+            path = self._rejoin_to or self.playback
+            q_path, _ = path.sample(path.u)
+            if any(abs(a - b) > t for a, b, t in zip(self.actual_q, q_path, self.end_tol)):
+                self._rejoin_to = path
+                self.playback = Playback(
+                    joint_move(self.platform, self.cfg, self.actual_q, q_path), self.cycle_s, name="rejoin"
+                )
+                self.event("rejoin", to_index=path.u, seconds=self.playback.n * self.cycle_s)
+            else:
+                self._rejoin_to = None
+                self.playback = path
+                path.ramp_to(1.0, self._start_cycles())
+            self.override = [None] * 5
             if self.job is not None:
                 self.job.state = "running"
             self._set_state("RUNNING" if self.job is not None else "MOVING")
+
+    def _start_cycles(self) -> int:
+        return stop_cycles(self._vmax_per_cycle(), self.amax, self.cycle_s, self.cfg.gateway.stop_time_s)
 
     def abort(self) -> None:
         with self.lock:

@@ -1,0 +1,83 @@
+"""Talking to a running daemon over Zenoh: commands (queries) and status (subscription)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import threading
+import time
+
+from gateway.config import CellConfig
+from gateway.messaging import KeySpace, MessageError, decode, open_session
+from gateway.messaging.gateway import CommandReply, GatewayStatus
+
+
+class DaemonError(ValueError):
+    """The daemon refused a command, or did not answer."""
+
+
+class DaemonClient:
+    """One Zenoh session to the daemon of a cell (use as a context manager)."""
+
+    def __init__(self, cfg: CellConfig):
+        self.cfg = cfg
+        self.keys = KeySpace(cfg.cell_id)
+        self.session = open_session(cfg)
+        self._seq = 0
+
+    def __enter__(self) -> DaemonClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.session.close()
+
+    def command(self, verb: str, timeout: float = 60.0, **args) -> dict:
+        """Send a command; its result object, or DaemonError with the daemon's one-line reason."""
+        self._seq += 1
+        payload = json.dumps({"stamp": time.time(), "seq": self._seq, **args}, allow_nan=False)
+        replies = self.session.get(self.keys.gateway_cmd(verb), payload=payload, timeout=timeout)
+        for reply in replies:
+            sample = reply.ok if reply.ok is not None else reply.err
+            try:
+                answer = decode(CommandReply, sample.payload.to_bytes())
+            except MessageError as exc:
+                raise DaemonError(f"{verb}: unreadable reply from the daemon: {exc}") from None
+            if not answer.ok:
+                raise DaemonError(f"{verb}: {answer.error}")
+            return answer.result or {}
+        raise DaemonError(
+            f"{verb}: no answer from the gateway daemon of cell {self.cfg.cell_id} at "
+            f"{self.cfg.zenoh.endpoint} within {timeout:g} s (is `cellgate run` running?)"
+        )
+
+    def watch_status(self, callback) -> object:
+        """Call `callback(GatewayStatus)` for every published status; returns the subscriber."""
+
+        def on_sample(sample) -> None:
+            with contextlib.suppress(MessageError):  # a CLI viewer only shows valid statuses
+                callback(decode(GatewayStatus, sample.payload.to_bytes()))
+
+        return self.session.declare_subscriber(self.keys.gateway_status, on_sample)
+
+    def next_status(self, timeout: float = 5.0) -> GatewayStatus:
+        """The next published status."""
+        got: list[GatewayStatus] = []
+        ready = threading.Event()
+
+        def keep(status: GatewayStatus) -> None:
+            got.append(status)
+            ready.set()
+
+        sub = self.watch_status(keep)
+        try:
+            if not ready.wait(timeout):
+                raise DaemonError(
+                    f"status: nothing published on {self.keys.gateway_status} within {timeout:g} s "
+                    f"(is `cellgate run` running?)"
+                )
+            return got[0]
+        finally:
+            sub.undeclare()

@@ -1,0 +1,254 @@
+"""The gateway: master + real-time loop + run record, with a lifecycle and validated commands.
+
+Lifecycle (ros2_control style): `configure()` checks the bus budget, boots the nodes and configures
+them over SDO, NMT-starts them; `activate()` starts the real-time loop (SYNC and RPDOs flow, every
+axis streamed its actual position) and runs the CiA 402 enable sequence, after which the axes hold
+position; `deactivate()` stops any motion with a controlled stop, disables the drives and stops
+the loop; `close()` releases the bus and closes the record.
+
+Commands (`command(verb, request)`) run one at a time in the caller's thread (the Zenoh queryable);
+each is validated against the state and either changes what the loop streams or raises
+CommandError / ValueError with a one-line reason and changes nothing. Planning (plan_path,
+plan_move, replan) happens here, never in the loop.
+
+`motion` is the MotionInterface the laser alignment (gateway.align) drives: current_pose() and
+move_to(pose, timeout) through the normal real-time path.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+
+from gateway.busload import check_bus_load
+from gateway.config import CellConfig
+from gateway.kinematics import PosePlatform
+from gateway.master import Master, MasterError
+from gateway.master.master import NMT_OPERATIONAL
+from gateway.record import RunRecord
+from gateway.rt.clock import Clock
+from gateway.rt.loop import CommandError, Job, RtLoop
+from gateway.rt.motion import joint_move
+
+log = logging.getLogger(__name__)
+
+
+class MotionInterface:
+    """Moves through the gateway's real-time path, for routines such as the laser alignment."""
+
+    def __init__(self, gateway: Gateway):
+        self._gw = gateway
+
+    def current_pose(self) -> np.ndarray:
+        """Target pose in frame A [x, y, z mm, pitch, yaw deg] from the axes' actual positions."""
+        return self._gw.platform.forward(np.array(self._gw.loop.current_q()))
+
+    def move_to(self, pose, timeout: float = 60.0) -> np.ndarray:
+        """Plan a point-to-point move to `pose`, stream it, wait until it ends; returns the pose reached."""
+        self._gw.move(pose)
+        self._gw.wait_idle(timeout)
+        return self.current_pose()
+
+
+class Gateway:
+    """See the module docstring. `bus` and `clock` are injectable (virtual bus, stepped clock)."""
+
+    def __init__(
+        self,
+        cfg: CellConfig,
+        bus: can.BusABC | None = None,
+        clock: Clock | None = None,
+        record: bool = True,
+        record_dir: Path | None = None,
+    ):
+        self.cfg = cfg
+        self.platform = PosePlatform.from_config(cfg)
+        self.busload = check_bus_load(cfg)
+        self.master = Master(cfg, bus)
+        self.record = RunRecord(cfg, record_dir) if record else None
+        self.loop = RtLoop(cfg, self.master, clock=clock, record=self.record)
+        self.motion = MotionInterface(self)
+        self._thread: threading.Thread | None = None
+        self._cmd = threading.Lock()
+        self._job_ids = itertools.count(1)
+        self.corrections = {"applied": 0, "rejected": 0, "last_reason": None}
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def configure(self) -> None:
+        self.loop.event("busload", **self.busload.as_dict(self.cfg.gateway.max_bus_load))
+        self.master.open()
+        self.master.boot()
+        self.master.configure()
+        self.master.start()
+        self.master.start_heartbeat()
+        self.loop.event("configured", nodes=[link.node_id for link in self.master.links])
+
+    def activate(self) -> None:
+        realtime = not self.loop.clock.stepped
+        self._thread = threading.Thread(target=self.loop.run, kwargs={"realtime": realtime}, name="rt-loop")
+        self._thread.start()
+        with self.loop.lock:
+            self.loop._set_state("ENABLING")
+        self.master.enable()
+        self._wait(lambda: self.loop.state == "IDLE", 2.0, "the axes to hold position after enabling")
+
+    def deactivate(self) -> None:
+        """Controlled stop of any motion, disable every drive, stop the loop."""
+        loop = self.loop
+        if self._thread is None:
+            return
+        if loop.state in ("RUNNING", "MOVING", "PAUSING"):
+            loop.abort()
+        try:
+            self._wait(lambda: loop.playback is None or loop.playback.stopped, 30.0, "the controlled stop")
+            self.master.disable()
+        except (MasterError, TimeoutError) as exc:
+            log.error("deactivate", extra={"fields": {"error": str(exc)}})
+        loop.stop()
+        self._thread.join(timeout=5.0)
+        self._thread = None
+        loop.event("deactivated")
+
+    def close(self) -> None:
+        self.deactivate()
+        self.master.close()
+        if self.record is not None:
+            self.record.close()
+
+    # -- commands --------------------------------------------------------------------------------
+    def command(self, verb: str, request) -> dict:
+        """Run one validated command; returns its result object."""
+        handler = getattr(self, f"_cmd_{verb}", None)
+        if handler is None:
+            raise CommandError(f"unknown command {verb!r}")
+        with self._cmd:
+            result = handler(request)
+        self.loop.event("command", verb=verb, result=result)
+        return result
+
+    def _cmd_status(self, request) -> dict:
+        return self.status()
+
+    def _cmd_start(self, request) -> dict:
+        from gateway.trajectory import plan_path, read_path
+
+        self.loop._require("start a job", "IDLE")
+        path_B = read_path(request.path) if request.path else None
+        plan = plan_path(self.cfg, path_B=path_B)
+        plans = [plan]
+        q_now = np.array(self.loop.current_q())
+        gap = np.abs(np.asarray(plan.q[0]) - q_now)
+        if (gap > np.array(self.loop.end_tol)).any():
+            plans.insert(0, self._plan_move(q_now, plan.pose[0]))
+        job = Job(Path(request.path).name if request.path else "standard path", plans, id=next(self._job_ids))
+        self.loop.start_job(job)
+        return {
+            "job": job.id,
+            "name": job.name,
+            "phases": len(plans),
+            "duration_s": sum(p.duration for p in plans),
+        }
+
+    def _cmd_pause(self, request) -> dict:
+        self.loop.pause()
+        return {"state": self.loop.state}
+
+    def _cmd_resume(self, request) -> dict:
+        self.loop.resume()
+        return {"state": self.loop.state}
+
+    def _cmd_abort(self, request) -> dict:
+        self.loop.abort()
+        return {"state": self.loop.state}
+
+    def _cmd_move(self, request) -> dict:
+        plan = self.move(request.pose)
+        return {"state": self.loop.state, "duration_s": plan.duration}
+
+    def _cmd_reset(self, request) -> dict:
+        return self.reset()
+
+    def _cmd_align(self, request) -> dict:
+        try:
+            from gateway import align
+        except ImportError:
+            raise CommandError("align: the alignment routine (gateway.align) is not installed") from None
+        self.loop._require("align", "IDLE")
+        return align.run(self.cfg, self.motion, timeout_s=request.timeout_s)
+
+    # -- command bodies ----------------------------------------------------------------------
+    def move(self, pose):
+        """Plan and start a point-to-point move to a target pose in A (IDLE only)."""
+        self.loop._require("move", "IDLE")
+        pose = np.asarray(pose, dtype=float)
+        self.platform.inverse(pose)  # workspace and limits: a clear error naming the axis
+        plan = self._plan_move(np.array(self.loop.current_q()), pose)
+        self.loop.move(plan)
+        return plan
+
+    def _plan_move(self, q_start, pose_goal):
+        """gateway.trajectory.plan_move where available, else a jerk-limited move in axis space."""
+        try:
+            from gateway.trajectory import plan_move
+        except ImportError:
+            return joint_move(self.platform, self.cfg, q_start, self.platform.inverse(pose_goal))
+        return plan_move(self.platform, q_start, pose_goal)
+
+    def reset(self) -> dict:
+        """Clear a fault: recover lost nodes (boot, configure, start), fault-reset and enable the drives."""
+        loop, master = self.loop, self.master
+        loop._require("reset", "FAULT")
+        self._wait(lambda: loop.playback is None or loop.playback.stopped, 30.0, "the stop ramp")
+        now = time.monotonic_ns()
+        timeout = int(self.cfg.gateway.heartbeat_timeout_ms * 1e6)
+        lost = [
+            lk for lk in master.links if lk.nmt_state != NMT_OPERATIONAL or now - lk.heartbeat_ns > timeout
+        ]
+        for link in lost:
+            link.active = False
+        try:
+            if lost:
+                master.boot(lost)
+                master.configure(lost)
+                master.start(lost)
+        finally:
+            for link in lost:
+                link.active = True
+        off = [lk for lk in master.links if lk.state != "OPERATION ENABLED"]
+        master.enable(off)
+        self._wait(lambda: all(loop.enabled), 1.0, "the loop to see every drive enabled")
+        loop.clear_fault()
+        return {
+            "state": loop.state,
+            "recovered": [lk.axis for lk in lost],
+            "re_enabled": [lk.axis for lk in off],
+        }
+
+    # -- status ------------------------------------------------------------------------------
+    def status(self) -> dict:
+        snap = self.loop.snapshot()
+        snap["corrections"] = dict(self.corrections)
+        snap["cell_id"] = self.cfg.cell_id
+        return snap
+
+    def wait_idle(self, timeout: float) -> None:
+        """Wait until the current move or job has ended (IDLE); CommandError on FAULT."""
+        self._wait(lambda: self.loop.state in ("IDLE", "FAULT"), timeout, "the motion to end")
+        if self.loop.state == "FAULT":
+            raise CommandError(f"motion stopped by a fault: {self.loop.fault.message}")
+
+    def _wait(self, predicate, timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"timed out after {timeout:g} s waiting for {what}")
+            time.sleep(0.002)
+
+
+__all__ = ["CommandError", "Gateway", "MotionInterface"]

@@ -1,0 +1,91 @@
+"""`cellgate run`: the long-running gateway daemon (systemd unit: config/cellgate.service).
+
+Boots and configures the drives, enables them, streams a target to every axis every cycle (holding
+position when no job runs), answers commands on Zenoh and publishes its status. Logs are JSON
+lines on stderr (journald keeps them as they are). SIGTERM or SIGINT: controlled stop of any
+motion, drives disabled, clean exit with status 0.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+
+from gateway.config import CellConfig
+from gateway.messaging import open_session
+
+from .gateway import Gateway
+from .service import ZenohService
+
+log = logging.getLogger("gateway.daemon")
+
+
+class JsonLines(logging.Formatter):
+    """One JSON object per record: t, level, logger, msg and the record's structured `fields`."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        out = {
+            "t": round(record.created, 6),
+            "level": record.levelname.lower(),
+            "logger": record.name,
+            "msg": record.getMessage(),
+        }
+        fields = getattr(record, "fields", None)
+        if fields:
+            out.update(fields)
+        if record.exc_info:
+            out["exc"] = self.formatException(record.exc_info)
+        return json.dumps(out, default=str)
+
+
+def setup_logging(level: int = logging.INFO) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(JsonLines())
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+    logging.getLogger("canopen").setLevel(logging.WARNING)
+    logging.getLogger("can").setLevel(logging.WARNING)
+
+
+def run_daemon(cfg: CellConfig, stop: threading.Event | None = None) -> int:
+    """Run until `stop` is set or SIGTERM/SIGINT arrives; returns the exit status."""
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: stop.set())
+    gateway = Gateway(cfg)
+    service = session = None
+    try:
+        log.info(
+            "starting",
+            extra={
+                "fields": {
+                    "cell_id": cfg.cell_id,
+                    "cycle_ms": cfg.cycle_ms,
+                    "record": str(gateway.record.path) if gateway.record else None,
+                }
+            },
+        )
+        gateway.configure()
+        gateway.activate()
+        session = open_session(cfg, hub=True)
+        service = ZenohService(gateway, session)
+        log.info(
+            "ready", extra={"fields": {"state": gateway.loop.state, "scheduling": gateway.loop.scheduling}}
+        )
+        while not stop.wait(0.5):
+            pass
+        log.info("stopping", extra={"fields": {"reason": "signal"}})
+        return 0
+    finally:
+        if service is not None:
+            service.close()
+        gateway.close()
+        if session is not None:
+            session.close()
+        log.info("stopped", extra={"fields": {"t": time.time()}})

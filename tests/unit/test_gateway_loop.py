@@ -1,0 +1,238 @@
+"""The gateway on python-can's virtual bus with the simulated drives in-process, on a stepped clock.
+
+Real canopen master, real drive simulator, real PDO/SYNC/heartbeat/EMCY traffic; only the clock is
+stepped so a few seconds of motion take a fraction of that.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import dataclass
+
+import can
+import numpy as np
+import pytest
+
+from drives.driveset import DriveSet
+from gateway.config import AXIS_NAMES, load_config
+from gateway.daemon import Gateway
+from gateway.kinematics import PosePlatform
+from gateway.master import Master, MasterError
+from gateway.record import STATES, read_record
+from gateway.rt.clock import SteppedClock
+from gateway.rt.loop import CommandError, Job
+
+_channels = itertools.count()
+
+
+@dataclass(frozen=True)
+class LinePlan:
+    """Stand-in for gateway.trajectory.Plan: a raised-cosine move between two axis vectors."""
+
+    dt: float
+    q: np.ndarray
+    pose: np.ndarray
+
+    @property
+    def duration(self) -> float:
+        return self.dt * (len(self.q) - 1)
+
+
+def line_plan(cfg, q0, q1, seconds: float) -> LinePlan:
+    """At least `seconds` long, and slow enough for 60% of every axis's vmax."""
+    vmax = np.array([cfg.axes[n].vmax for n in AXIS_NAMES])
+    seconds = max(seconds, float((np.pi / 2 * np.abs(np.asarray(q1) - q0) / (0.6 * vmax)).max()))
+    n = round(seconds / cfg.cycle_s) + 1
+    s = (1 - np.cos(np.linspace(0, np.pi, n))) / 2
+    q = np.asarray(q0) + s[:, None] * (np.asarray(q1) - np.asarray(q0))
+    return LinePlan(cfg.cycle_s, q, PosePlatform.from_config(cfg).forward(q))
+
+
+def wait_for(predicate, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.005)
+
+
+@pytest.fixture
+def cell(tmp_path):
+    """(cfg, drives, gateway): enabled and holding, on a private virtual channel."""
+
+    def make(**gateway_overrides):
+        channel = f"gw-test-{next(_channels)}"
+        over = {"can": {"channel": channel}, "gateway": {"record_dir": str(tmp_path), **gateway_overrides}}
+        cfg = load_config(overrides=over)
+        drives = DriveSet(cfg, can.Bus(interface="virtual", channel=channel)).start()
+        gw = Gateway(
+            cfg, bus=can.Bus(interface="virtual", channel=channel), clock=SteppedClock(), record_dir=tmp_path
+        )
+        gw.configure()
+        gw.activate()
+        made.append((drives, gw))
+        return cfg, drives, gw
+
+    made: list = []
+    yield make
+    for drives, gw in made:
+        gw.close()
+        drives.stop()
+
+
+# Axis start (home = 0 counts) to a point inside every limit.
+Q1 = np.array([20.0, 5.0, 10.0, 8.0, 0.5])
+
+
+def test_boot_timeout_names_every_missing_node():
+    cfg = load_config(overrides={"can": {"channel": "gw-nobody"}, "gateway": {"boot_timeout_s": 0.2}})
+    master = Master(cfg).open()
+    try:
+        with pytest.raises(
+            MasterError, match=r"node 1 \(X\), node 2 \(Y\), node 3 \(B1\), node 4 \(B2\), node 5 \(C\)"
+        ):
+            master.boot()
+    finally:
+        master.close()
+
+
+def test_enable_holds_every_axis_and_configures_drives(cell):
+    cfg, drives, gw = cell()
+    assert gw.loop.state == "IDLE"
+    for name in AXIS_NAMES:
+        d = drives[name]
+        assert d.state.label == "OPERATION ENABLED"
+        assert d.mode == 8
+    assert gw.master.links[0].node.sdo[0x6065].raw == round(
+        cfg.axes["X"].following_error_window * cfg.axes["X"].counts_per_unit
+    )
+    assert gw.master.links[2].node.sdo[0x607D][2].raw == round(
+        cfg.axes["B1"].max * cfg.axes["B1"].counts_per_unit
+    )
+
+
+def test_job_ends_at_plan_end_and_record_stays_within_limits(cell):
+    cfg, _drives, gw = cell()
+    loop = gw.loop
+    q0 = np.array(loop.current_q())
+    plan = line_plan(cfg, q0, Q1, 1.5)
+    loop.start_job(Job("line", [plan], id=1))
+    wait_for(lambda: loop.state == "IDLE")
+    assert loop.job.state == "completed"
+    tol = np.array(loop.end_tol)
+    assert (np.abs(np.array(loop.current_q()) - Q1) <= tol).all()  # stated tolerance: end_tolerance x window
+    gw.record.flush()
+    header, rows, events = read_record(gw.record.path)
+    cpu = np.array(header["counts_per_unit"])
+    q_cmd = rows["cmd"] / cpu
+    lower = np.array([cfg.axes[n].min for n in AXIS_NAMES])
+    upper = np.array([cfg.axes[n].max for n in AXIS_NAMES])
+    assert ((q_cmd >= lower - 1e-9) & (q_cmd <= upper + 1e-9)).all()
+    running = rows["state"] == STATES.index("RUNNING")
+    assert running.sum() >= len(plan.q) - 2
+    assert np.abs(rows["ferr"][running]).max(axis=0).tolist() <= [
+        cfg.axes[n].following_error_window for n in AXIS_NAMES
+    ]
+    assert [e["result"] for e in events if e["kind"] == "job_end"] == ["completed"]
+
+
+def test_pause_stops_on_the_path_and_resume_completes(cell):
+    cfg, _drives, gw = cell()
+    loop = gw.loop
+    plan = line_plan(cfg, loop.current_q(), Q1, 2.0)
+    loop.start_job(Job("line", [plan], id=1))
+    wait_for(lambda: loop.playback.u > 300)
+    loop.pause()
+    wait_for(lambda: loop.state == "PAUSED")
+    at = loop.job.paused_at
+    assert 300 < at["index"] < len(plan.q) - 1
+    held = loop.current_q()
+    time.sleep(0.1)
+    assert np.allclose(loop.current_q(), held, atol=1e-3)
+    loop.resume()
+    wait_for(lambda: loop.state == "IDLE")
+    assert loop.job.state == "completed"
+
+
+def test_bad_commands_change_nothing(cell):
+    _cfg, _drives, gw = cell()
+    loop = gw.loop
+    for bad in (loop.pause, loop.resume, loop.abort, loop.clear_fault):
+        with pytest.raises(CommandError, match="in state IDLE"):
+            bad()
+    assert loop.state == "IDLE" and loop.job is None and loop.playback is None
+
+
+def test_emcy_stops_job_with_cause_and_resume_after_reset_completes(cell):
+    cfg, drives, gw = cell()
+    loop = gw.loop
+    plan = line_plan(cfg, loop.current_q(), Q1, 2.0)
+    loop.start_job(Job("line", [plan], id=1))
+    wait_for(lambda: loop.playback.u > 200)
+    drives["B1"].write(0x2000, 4, 0x5441)  # inject a fault: the drive sends EMCY and goes to FAULT
+    wait_for(lambda: loop.state == "FAULT")
+    assert loop.fault.axis == "B1" and loop.fault.kind in ("emcy", "drive_fault")
+    assert "0x5441" in loop.fault.message or "FAULT" in loop.fault.message
+    wait_for(lambda: loop.job.paused_at is not None)
+    assert loop.job.state == "faulted"
+    paused = loop.job.paused_at["index"]
+    assert 200 < paused < len(plan.q) - 1
+    result = gw.reset()
+    assert result["re_enabled"] == ["B1"] and loop.state == "PAUSED"
+    loop.resume()
+    wait_for(lambda: loop.state == "IDLE")
+    assert loop.job.state == "completed"
+    assert (np.abs(np.array(loop.current_q()) - Q1) <= np.array(loop.end_tol)).all()
+
+
+def test_silenced_drive_stops_all_axes_within_heartbeat_timeout(cell):
+    cfg, drives, gw = cell()
+    loop = gw.loop
+    plan = line_plan(cfg, loop.current_q(), Q1, 3.0)
+    loop.start_job(Job("line", [plan], id=1))
+    wait_for(lambda: loop.playback.u > 100)
+    last_hb = gw.master.links[1].heartbeat_ns
+    drives["Y"].silence(True)
+    wait_for(lambda: loop.state == "FAULT")
+    detected = time.monotonic_ns()
+    assert (loop.fault.kind, loop.fault.axis) == ("heartbeat", "Y"), loop.fault.message
+    # heartbeat timeout, plus one heartbeat period (the silence starts up to one period after the last
+    # beat) and a few stepped cycles of margin
+    assert (detected - last_hb) / 1e6 < cfg.gateway.heartbeat_timeout_ms + cfg.gateway.heartbeat_ms + 50
+    wait_for(lambda: loop.playback is None or loop.playback.stopped)
+    with pytest.raises(MasterError):
+        gw.reset()  # the node is still silent: reset fails, the fault stays
+    assert loop.state == "FAULT"
+    drives["Y"].silence(False)
+    gw.reset()
+    assert loop.state == "PAUSED"
+    loop.resume()
+    wait_for(lambda: loop.state == "IDLE")
+    assert loop.job.state == "completed"
+
+
+def test_following_error_beyond_gateway_window_faults(cell):
+    cfg, _drives, gw = cell()
+    loop = gw.loop
+    loop.supervisor.window[0] = 0.05  # gateway window for X only: the drive's own window is larger
+    plan = line_plan(cfg, loop.current_q(), Q1, 1.0)
+    loop.start_job(Job("line", [plan], id=1))
+    wait_for(lambda: loop.state == "FAULT")
+    assert loop.fault.kind == "following_error" and loop.fault.axis == "X"
+
+
+def test_limit_about_to_be_crossed_stops_before_the_drive_sees_it(cell):
+    cfg, drives, gw = cell()
+    loop = gw.loop
+    beyond = Q1.copy()
+    beyond[1] = cfg.axes["Y"].max + 5.0
+    plan = line_plan(cfg, loop.current_q(), beyond, 3.0)
+    loop.start_job(Job("over", [plan], id=1))
+    wait_for(lambda: loop.state == "FAULT")
+    assert loop.fault.kind == "limit" and loop.fault.axis == "Y"
+    wait_for(lambda: loop.playback is None or loop.playback.stopped)
+    gw.record.flush()
+    _, rows, _ = read_record(gw.record.path)
+    y_max_counts = cfg.axes["Y"].max * cfg.axes["Y"].counts_per_unit
+    assert rows["cmd"][:, 1].max() <= y_max_counts
+    assert drives["Y"].state.label == "OPERATION ENABLED"  # the drive never saw a bad target
