@@ -1,0 +1,129 @@
+"""vcan integration plumbing: run `vcan`-marked tests inside User-Mode Linux, and their fixtures.
+
+On a machine with a vcan0 (inside the UML of tools/vcan.py, or a Linux host with SocketCAN) the
+vcan tests run directly. Elsewhere each of them is replaced by a proxy item: the first proxy boots
+UML once and runs all selected vcan tests inside (`python -m pytest NODEIDS -m vcan --junitxml`),
+then every proxy reports its own test's outcome from the junit XML, so a failure inside fails the
+host run. Where no harness can run the proxies skip with the reason, except with
+CELLGATE_REQUIRE_VCAN=1 (CI), where they fail.
+
+Fixtures for vcan tests (reusable by every tests/integration/test_*_vcan.py):
+  vcan_config      the default cell on socketcan:vcan0 at an 8 ms cycle
+  start_drives     factory: start_drives(*extra_args) -> DrivesProcess (`cellgate drives` on vcan0)
+  drives_process   one running `cellgate drives` process (default config, all axes)
+  candump          a `candump -L vcan0` capture running for the test (start it before the drives)
+  master           a python canopen Network on vcan0 with a BaseNode402 per axis (not started)
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from .harness import CYCLE_MS, Candump, DrivesProcess, uml_session_results, vcan_present
+
+
+def _required() -> bool:
+    return os.environ.get("CELLGATE_REQUIRE_VCAN", "") not in ("", "0")
+
+
+class UmlProxy(pytest.Item):
+    """Stands for one vcan test on a host without vcan0: reports its outcome from the UML run."""
+
+    def __init__(self, *, inner: str, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.inner = inner
+        self.add_marker("vcan")
+
+    def runtest(self) -> None:
+        results = uml_session_results(self.config, self.config.stash[_VCAN_IDS])
+        outcome, text = results.get(self.inner, ("missing", "the test did not run inside UML"))
+        if outcome == "passed":
+            return
+        if outcome == "skipped" and not _required():
+            pytest.skip(f"skipped inside UML: {text}")
+        if outcome == "unavailable":
+            if _required():
+                pytest.fail(f"CELLGATE_REQUIRE_VCAN=1 but the vcan harness cannot run: {text}", pytrace=False)
+            pytest.skip(f"no vcan harness here: {text}")
+        pytest.fail(f"inside UML on vcan0: {outcome}: {text}", pytrace=False)
+
+    def reportinfo(self):
+        return self.path, None, f"{self.name} [in UML on vcan0]"
+
+
+def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list) -> None:
+    if vcan_present():
+        return
+    for i, item in enumerate(items):
+        if item.get_closest_marker("vcan") is not None and not isinstance(item, UmlProxy):
+            items[i] = UmlProxy.from_parent(item.parent, name=item.name, inner=item.nodeid)
+    config.stash[_VCAN_IDS] = [it.inner for it in items if isinstance(it, UmlProxy)]
+
+
+_VCAN_IDS = pytest.StashKey[list]()
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.stash[_VCAN_IDS] = []
+
+
+# ----- fixtures (used inside UML, where vcan0 exists) --------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def vcan_config():
+    from gateway.config import load_config
+
+    return load_config(
+        overrides={"can": {"interface": "socketcan", "channel": "vcan0"}, "cycle_ms": CYCLE_MS}
+    )
+
+
+@pytest.fixture
+def candump(tmp_path):
+    dump = Candump(tmp_path / "candump.log").start()
+    yield dump
+    dump.stop()
+
+
+@pytest.fixture
+def start_drives(tmp_path):
+    procs: list[DrivesProcess] = []
+
+    def start(*args: str) -> DrivesProcess:
+        proc = DrivesProcess(list(args), log=tmp_path / f"drives{len(procs)}.err").start()
+        procs.append(proc)
+        return proc
+
+    yield start
+    for proc in procs:
+        proc.stop()
+
+
+@pytest.fixture
+def drives_process(start_drives):
+    return start_drives()
+
+
+@pytest.fixture
+def master(vcan_config):
+    import canopen
+    from canopen.profiles.p402 import BaseNode402
+
+    from drives import eds_path
+
+    net = canopen.Network()
+    net.connect(interface="socketcan", channel="vcan0")
+    eds = str(eds_path(vcan_config))
+    net.axes = {}
+    for name, axis in vcan_config.axes.items():
+        node = BaseNode402(axis.node_id, eds)
+        net.add_node(node)
+        net.axes[name] = node
+    yield net
+    net.sync.stop()
+    for node in net.axes.values():
+        node.rpdo.stop()
+    net.disconnect()

@@ -1,0 +1,213 @@
+"""Plumbing of the vcan integration tests: the UML session runner, the drives process, candump."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from tools import vcan
+
+REPO = Path(__file__).resolve().parents[2]
+CYCLE_MS = 8.0  # relaxed cycle inside UML: clock reads are trapped syscalls, one virtual CPU
+UML_TIMEOUT_S = 600.0
+
+
+def vcan_present() -> bool:
+    """A SocketCAN vcan0 exists here (inside the harness's UML, or a Linux host with CAN)."""
+    return Path("/sys/class/net/vcan0").exists()
+
+
+_results_key = pytest.StashKey[dict]()
+
+
+def uml_session_results(config: pytest.Config, nodeids: list[str]) -> dict[str, tuple[str, str]]:
+    """Boot UML once per session, run `nodeids` inside, and map each nodeid to (outcome, text)."""
+    cached = config.stash.get(_results_key, None)
+    if cached is not None:
+        return cached
+    reason = vcan.unavailable_reason()
+    if reason is not None:
+        results = {nid: ("unavailable", reason) for nid in nodeids}
+    else:
+        results = _run_inside(config, nodeids)
+    config.stash[_results_key] = results
+    return results
+
+
+def _run_inside(config: pytest.Config, nodeids: list[str]) -> dict[str, tuple[str, str]]:
+    with tempfile.TemporaryDirectory(prefix="cellgate-junit-") as tmp:
+        junit = Path(tmp) / "inner.xml"
+        cmd = [sys.executable, "-m", "pytest", "-q", "-m", "vcan", "-p", "no:cacheprovider"]
+        cmd += ["-o", "junit_family=xunit2", f"--junitxml={junit}", *nodeids]
+        env = {
+            **os.environ,
+            "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])),
+        }
+        started = time.monotonic()
+        result = vcan.run(cmd, cwd=config.rootpath, env=env, timeout=UML_TIMEOUT_S)
+        took = time.monotonic() - started
+        log = Path(tmp) / "out"
+        log.write_text(result.stdout + result.stderr)
+        summary = (result.stdout + result.stderr).strip().splitlines()[-1:] or ["(no output)"]
+        reporter = config.pluginmanager.get_plugin("terminalreporter")
+        if reporter is not None:
+            reporter.write_line(f"\nvcan: UML run of {len(nodeids)} tests took {took:.0f} s: {summary[0]}")
+        if not junit.exists():
+            text = (result.stderr or result.stdout).strip().splitlines()[-12:]
+            kind = "unavailable" if result.returncode == vcan.HARNESS_FAILED else "error"
+            return {nid: (kind, f"exit {result.returncode}: " + " | ".join(text)) for nid in nodeids}
+        return _parse_junit(junit, nodeids)
+
+
+def _junit_key(nodeid: str) -> tuple[str, str]:
+    """(classname, name) as pytest's junit XML spells a nodeid."""
+    path, *rest = nodeid.split("::")
+    parts = [path.removesuffix(".py").replace("/", "."), *rest[:-1]]
+    return ".".join(parts), rest[-1]
+
+
+def _parse_junit(junit: Path, nodeids: list[str]) -> dict[str, tuple[str, str]]:
+    by_key: dict[tuple[str, str], tuple[str, str]] = {}
+    for case in ET.parse(junit).iter("testcase"):
+        outcome, text = "passed", ""
+        for tag in ("failure", "error", "skipped"):
+            el = case.find(tag)
+            if el is not None:
+                outcome = {"failure": "failed", "error": "error", "skipped": "skipped"}[tag]
+                text = (el.get("message") or "") + ("\n" + el.text if el.text and tag != "skipped" else "")
+                break
+        by_key[(case.get("classname", ""), case.get("name", ""))] = (outcome, text.strip())
+    return {
+        nid: by_key.get(_junit_key(nid), ("missing", "no result in the UML run's junit XML"))
+        for nid in nodeids
+    }
+
+
+# ----- processes used by the tests inside UML ----------------------------------------------------
+
+
+@dataclass
+class Frame:
+    t: float
+    can_id: int
+    data: bytes
+
+
+class Candump:
+    """`candump -L vcan0` into a log file for the duration of a test (line-buffered, read while it runs)."""
+
+    def __init__(self, path: Path, channel: str = "vcan0") -> None:
+        self.path, self.channel = path, channel
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> Candump:
+        self._file = self.path.open("wb")
+        self.proc = subprocess.Popen(
+            ["stdbuf", "-oL", "candump", "-L", self.channel], stdout=self._file, stderr=subprocess.DEVNULL
+        )
+        time.sleep(0.2)  # candump has bound its socket
+        return self
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=3)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._file.close()
+
+    def frames(self) -> list[Frame]:
+        """Frames logged so far (`(time) vcan0 ID#DATA` lines)."""
+        self._file.flush()
+        out = []
+        for line in self.path.read_text().splitlines():
+            parts = line.split()
+            if len(parts) != 3 or "#" not in parts[2]:
+                continue
+            ident, _, data = parts[2].partition("#")
+            out.append(Frame(float(parts[0].strip("()")), int(ident, 16), bytes.fromhex(data)))
+        return out
+
+    def cob_ids(self) -> set[int]:
+        return {f.can_id for f in self.frames()}
+
+
+class DrivesProcess:
+    """A `cellgate drives` process on vcan0 (all configured axes), with its stdin runtime control."""
+
+    def __init__(self, args: list[str], log: Path, config: str | None = None) -> None:
+        self.args, self.log, self.config = args, log, config
+        self.proc: subprocess.Popen | None = None
+        self.ready: dict = {}
+        self._lines: list[str] = []
+        self._cond = threading.Condition()
+
+    def start(self, timeout: float = 60.0) -> DrivesProcess:
+        cmd = [sys.executable, "-m", "tools.cli.main", "drives", "--bus", "socketcan:vcan0"]
+        cmd += ["--cycle-ms", str(CYCLE_MS), *(["--config", self.config] if self.config else []), *self.args]
+        env = {**os.environ, "PYTHONPATH": str(REPO)}
+        self._err = self.log.open("wb")
+        self.proc = subprocess.Popen(
+            cmd, cwd=REPO, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._err, text=True
+        )
+        threading.Thread(target=self._read, daemon=True).start()
+        line = self._next_line(timeout)
+        if line is None:
+            self.stop()
+            raise RuntimeError(f"cellgate drives did not become ready: {self.log.read_text()[-2000:]}")
+        self.ready = json.loads(line)
+        return self
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            with self._cond:
+                self._lines.append(line.strip())
+                self._cond.notify_all()
+        with self._cond:
+            self._cond.notify_all()
+
+    def _next_line(self, timeout: float) -> str | None:
+        end = time.monotonic() + timeout
+        with self._cond:
+            while not self._lines:
+                left = end - time.monotonic()
+                if left <= 0 or (self.proc.poll() is not None and not self._lines):
+                    return None
+                self._cond.wait(min(left, 0.5))
+            return self._lines.pop(0)
+
+    def control(self, line: str, timeout: float = 10.0) -> str:
+        """Send one runtime-control command on stdin; returns the one-line reply."""
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+        reply = self._next_line(timeout)
+        if reply is None:
+            raise RuntimeError(f"no reply from cellgate drives to {line!r}")
+        return reply
+
+    def stop(self, timeout: float = 10.0) -> int:
+        """SIGTERM and wait: returns the exit status (0 = clean)."""
+        if self.proc is None:
+            return 0
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._err.close()
+        return self.proc.returncode
