@@ -117,8 +117,8 @@ class LaserSimConfig(Section):
 
     noise_mm: NonNegativeFloat = 0.0005
     linearity_fso: NonNegativeFloat = 0.0
-    mounting_mm: NonNegativeFloat = 0.5
-    mounting_deg: NonNegativeFloat = 1.0
+    mounting_mm: NonNegativeFloat = 0.2
+    mounting_deg: NonNegativeFloat = 0.5
     seed: int = 7
 
 
