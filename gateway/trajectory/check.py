@@ -50,15 +50,19 @@ class Limits:
         return self.rates[2]
 
 
-def differences(q: np.ndarray, dt: float, before: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+def differences(
+    q: np.ndarray, dt: float, before: np.ndarray | None = None, held: bool = True
+) -> tuple[np.ndarray, ...]:
     """FD velocity, acceleration and jerk of targets (N, 5), padded with 3 targets on each side.
 
-    After the stream the last target is held (a plan ends at rest). Before it, `before` are the three
-    targets already streamed (for a replan: continuity across the switch), or the first one held.
+    After the stream the last target is held (a plan ends at rest; held=False: no padding, for a
+    piece of a stream). Before it, `before` are the three targets already streamed (for a replan:
+    continuity across the switch), or the first one held.
     """
     q = np.asarray(q, dtype=float)
     head = np.repeat(q[:1], 3, axis=0) if before is None else np.asarray(before, dtype=float)[-3:]
-    padded = np.concatenate([head, q, np.repeat(q[-1:], 3, axis=0)])
+    tail = np.repeat(q[-1:], 3 if held else 0, axis=0)
+    padded = np.concatenate([head, q, tail])
     v = np.diff(padded, axis=0) / dt
     a = np.diff(v, axis=0) / dt
     j = np.diff(a, axis=0) / dt

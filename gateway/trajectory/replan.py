@@ -26,7 +26,7 @@ from scipy.spatial.transform import Rotation
 from gateway.config import CellConfig
 from gateway.kinematics import PosePlatform
 
-from .check import Limits
+from .check import Limits, differences
 from .errors import TrajectoryError
 from .path import apply_transform, homogeneous
 from .plan import Plan
@@ -80,14 +80,12 @@ def replan(plan: Plan, index: int, correction) -> Plan:
     before = plan.q[max(0, index - 3) : index]
     before = np.concatenate([np.repeat(plan.q[:1], 3 - len(before), axis=0), before])
     offset = q_new - q_old
-    # authority the offline plan left free: the configured limits minus its nominal (fractional) ones
-    free = np.maximum(plan.full_limits.rates - plan.limits.rates, 0.05 * plan.full_limits.rates)
-    # the blend must carry the offsets it spans: first guess over the whole rest, then over the blend
-    blend_s = _blend_time(offset, free)
-    blend_s = _blend_time(offset[: int(np.ceil(blend_s / plan.dt)) + 1], free)
+    blend_s = _shortest_blend(q_old, offset, before, plan)
     for _ in range(_BLEND_TRIES):
         n = int(np.ceil(blend_s / plan.dt))
         q = _blend(q_old, q_new, n)
+        pose = _held(new_pose, len(q)).copy()  # after the blend the targets are IK(new_pose) exactly
+        pose[: n + 1] = platform.forward(q[: n + 1])
         try:
             return make_plan(
                 platform,
@@ -105,12 +103,32 @@ def replan(plan: Plan, index: int, correction) -> Plan:
                 # a rigid motion keeps distances: after the blend the targets are as far from the
                 # corrected path as the old ones were from the old path
                 deviation=plan.corridor_mm,
+                pose=pose,
             )
         except TrajectoryError:
             blend_s *= 1.5
     raise TrajectoryError(
         f"the correction cannot be blended in within the axis limits (blends up to {blend_s / 1.5:.1f} s)"
     )
+
+
+def _shortest_blend(q_old: np.ndarray, offset: np.ndarray, before: np.ndarray, plan: Plan) -> float:
+    """The shortest blend time (s) whose own rates fit in the authority the old stream leaves free.
+
+    Over a blend of T the old stream uses at most `used` (finite differences over that window), and
+    the rates add (|old + blend| <= |old| + |blend|), so T fits if w' d/T <= vmax - used_v, and so on,
+    for the largest offset d in the window. Both sides grow with T: the smallest T that fits is found
+    by growing it from _MIN_BLEND_S in steps of 25%.
+    """
+    floor = 0.05 * plan.full_limits.rates  # never plan on less than 5% of a limit
+    blend_s = _MIN_BLEND_S
+    for _ in range(40):
+        n = int(np.ceil(blend_s / plan.dt)) + 1
+        used = np.stack([np.abs(d).max(axis=0) for d in differences(q_old[:n], plan.dt, before, held=False)])
+        if _blend_time(offset[:n], np.maximum(plan.full_limits.rates - used, floor)) <= blend_s:
+            break
+        blend_s *= 1.25
+    return blend_s
 
 
 def _blend_time(offset: np.ndarray, free: np.ndarray) -> float:

@@ -36,9 +36,9 @@ from scipy.ndimage import maximum_filter1d
 from scipy.spatial import cKDTree
 
 from gateway.config import AXIS_NAMES, CellConfig
-from gateway.kinematics import PosePlatform
+from gateway.kinematics import KinematicsError, PosePlatform
 
-from .check import Limits, peak_ratios, require_within, sample_excess
+from .check import TOLERANCE, Limits, peak_ratios, require_within, sample_excess
 from .errors import TrajectoryError
 from .path import load_path, nacelle_transform, path_in_A
 from .plan import Plan
@@ -48,7 +48,7 @@ Progress = Callable[[float, str], None]
 DENSE_STEP_MM = 5.0
 GRID_POINTS = 1200
 MAX_ROUNDS = 8
-_SHRINK = 0.97  # aim a little under the limit when lowering the speed locally
+_SHRINK = 0.995  # aim a little under the limit when lowering the speed locally
 
 toppra.setup_logging("WARNING")
 
@@ -62,8 +62,7 @@ def plan_path(cfg: CellConfig, path_B=None, progress: Progress | None = None) ->
     say = progress or (lambda fraction, message: None)
     say(0.0, "reading the path")
     platform = PosePlatform.from_config(cfg)
-    ref, roll = dense_path(load_path(cfg, path_B), nacelle_transform(cfg))
-    q_path = platform.inverse(ref)  # KinematicsError names the point and the axis
+    ref, roll, q_path = reachable_path(platform, load_path(cfg, path_B), nacelle_transform(cfg))
     t = cfg.trajectory
     limits = Limits.of(platform.joints, (t.velocity_fraction, t.acceleration_fraction, t.jerk_fraction))
     s_path = path_parameter(q_path, limits)
@@ -74,13 +73,36 @@ def plan_path(cfg: CellConfig, path_B=None, progress: Progress | None = None) ->
     return make_plan(platform, q, cfg.cycle_s, ref, s / s_path[-1], roll, limits, t.corridor_mm)
 
 
-def dense_path(path_B: np.ndarray, A_T_B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The Cartesian reference path in A: (K, 5) poses every <= DENSE_STEP_MM of x_B, leftover roll (K,)."""
+def reachable_path(
+    platform: PosePlatform, path_B: np.ndarray, A_T_B: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The dense reference path in A (K, 5), its leftover roll (K,) and its axis values (K, 5).
+
+    The file's own points are checked first, so an unreachable one is named by its index in the
+    file (and its axis); then the spline between them.
+    """
+    platform.inverse(path_in_A(path_B, A_T_B)[0])  # KinematicsError names the point and the axis
+    xs, ref, roll = dense_path(path_B, A_T_B)
+    try:
+        return ref, roll, platform.inverse(ref)
+    except KinematicsError as exc:
+        if exc.index is None:
+            raise
+        i = int(np.searchsorted(path_B[:, 0], xs[exc.index])) - 1
+        what = str(exc).rsplit(" (point", 1)[0]
+        raise KinematicsError(f"between path points {i} and {i + 1}: {what}", axis=exc.axis) from None
+
+
+def dense_path(path_B: np.ndarray, A_T_B: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x_B (K,), the Cartesian reference path in A (K, 5) every <= DENSE_STEP_MM of x_B, its roll (K,).
+
+    The path between the file's points is the cubic spline through them (z and alpha over x).
+    """
     x = path_B[:, 0]
     n = max(len(x), int(np.ceil((x[-1] - x[0]) / DENSE_STEP_MM)) + 1)
     xs = np.linspace(x[0], x[-1], n)
     dense = np.column_stack([xs, CubicSpline(x, path_B[:, 1:])(xs)])
-    return path_in_A(dense, A_T_B)
+    return (xs, *path_in_A(dense, A_T_B))
 
 
 def path_parameter(q_path: np.ndarray, limits: Limits) -> np.ndarray:
@@ -110,7 +132,7 @@ def retime(
         s = _fir(s_raw, taps)
         q = geometry(s)
         excess = sample_excess(q, dt, limits)
-        if excess.max() <= 1.0:
+        if excess.max() <= 1.0 + TOLERANCE:
             return s
         # lower the speed wherever the targets within the filter's reach are over the limit
         reach = maximum_filter1d(excess, size=4 * taps + 1)
@@ -185,16 +207,18 @@ def make_plan(
     correction: np.ndarray | None = None,
     settled_index: int = 0,
     deviation: float | None = None,
+    pose: np.ndarray | None = None,
 ) -> Plan:
     """Check targets (limits by finite differences, travel, corridor by FK) and wrap them in a Plan.
 
     `limits` are the plan's nominal limits; the targets are checked against `check` (default: the
     same), with `before` the targets streamed before them (see check.differences). `deviation`, if
-    known, is the corridor deviation from settled_index on (else it is measured by FK).
+    known, is the corridor deviation from settled_index on (else it is measured by FK); `pose`, if
+    known, is FK(q) (else it is computed).
     """
     require_within(q, dt, check or limits, before)
     platform.joints.check(q)
-    pose = platform.forward(q)
+    pose = platform.forward(q) if pose is None else pose
     if deviation is None:
         deviation = corridor_deviation(pose[settled_index:, :3], path[:, :3])
     if deviation > corridor_mm:
@@ -255,8 +279,7 @@ def duration_lower_bound(cfg: CellConfig, path_B=None) -> dict[str, float]:
     so a plan using fraction f of vmax cannot get below about 1/f of it.
     """
     platform = PosePlatform.from_config(cfg)
-    ref, _ = dense_path(load_path(cfg, path_B), nacelle_transform(cfg))
-    q_path = platform.inverse(ref)
+    _, _, q_path = reachable_path(platform, load_path(cfg, path_B), nacelle_transform(cfg))
     full = Limits.of(platform.joints)
     s_path = path_parameter(q_path, full)
     s = np.linspace(0.0, s_path[-1], 50 * len(s_path))
