@@ -301,7 +301,7 @@ def pose_from_conics(fits: list[EdgeFit], target: RingTarget, cam: Camera) -> tu
         lv = Q @ c
         lv /= np.linalg.norm(lv)
         ls.append(lv if lv[2] < 0 else -lv)
-    n = np.average(ls, axis=0, weights=r**2)
+    n = np.average(ls, axis=0, weights=r**5)  # normal error of ring k ~ 1/r^2, its noise ~ 1/sqrt(r)
     n /= np.linalg.norm(n)
     plane1 = plane_from_centre_normal(c, n)
     H1 = np.column_stack([plane1.e1, plane1.e2, c])

@@ -36,7 +36,7 @@ class LowRankResult:
     iterations: int
     converged: bool
     step_px: float  # size of the last update (image pixels equivalent)
-    rank_residual: float  # ||D - A||_F / ||D||_F at the solution (noise + model error)
+    rank_residual: float  # ||E||_F / ||D||_F at the solution (noise, occlusion, model error)
     sparse_fraction: float  # share of samples the sparse term E took (occlusion, clutter)
     valid_fraction: float  # share of samples that fell inside the image
 
@@ -183,7 +183,8 @@ def refine(
     if D is None or A is None:
         raise ValueError("refinement could not sample the target (off the image)")
     plane = _depth_from_profile(img, plane, target, cam, n_angles)
-    resid = float(np.linalg.norm(Dn - A) / np.linalg.norm(Dn))
+    # Linearized residual at the updated pose: D + J dtau - A = E.
+    resid = float(np.linalg.norm(E) / np.linalg.norm(Dn))
     # Occluded or cluttered samples: errors of a good part of the ring contrast.
     contrast = float(np.ptp(A.mean(axis=0)))
     sparse = float(np.mean(np.abs(E) > 0.25 * contrast))
@@ -191,12 +192,17 @@ def refine(
 
 
 def _depth_from_profile(img, plane: PlanePose, target: RingTarget, cam: Camera, n_angles: int) -> PlanePose:
-    """Rescale the depth so the edges of the mean unfolded profile sit at the known ring radii."""
+    """Rescale the depth so the edges of the mean unfolded profile sit at the known ring radii.
+
+    Blur moves the half-level contour of a curved edge toward its centre of curvature by about
+    sigma^2 / (2 rho) (px): the image of each ring looks smaller, the target further away. sigma^2
+    is measured from the width of the edge profiles themselves and the shift is added back.
+    """
     px_per_mm = cam.fx / plane.X0[2]
     grid = Unfolding(target, px_per_mm, n_angles, step_px=0.5)
     D = _sample(img, grid.pixels(plane, cam))
     prof = np.nanmedian(D, axis=0)
-    ratios, weights = [], []
+    found = []
     for k, r in enumerate(target.edges):
         sel = grid.band == k
         rho, p = grid.rho[sel], prof[sel]
@@ -206,9 +212,14 @@ def _depth_from_profile(img, plane: PlanePose, target: RingTarget, cam: Camera, 
         frac = (p - lo) / (hi - lo)
         d = rho[1] - rho[0]
         edge = rho[-1] + 0.5 * d - np.sum(frac) * d
-        ratios.append(r / edge)
-        weights.append(r**2)
-    if not ratios:
+        slope = np.clip(np.gradient(frac, rho), 0.0, None)
+        var_px = np.sum(slope * (rho - edge) ** 2) / max(np.sum(slope), 1e-12) * px_per_mm**2
+        found.append((r, edge, var_px))
+    if not found:
         return plane
-    f = float(np.average(ratios, weights=weights))
+    r, edge, var_px = map(np.array, zip(*found))
+    # Interpolating the samples widens the measured profile by about 1/6 px^2 (bilinear).
+    sigma2 = max(float(np.median(var_px)) - 1.0 / 6.0, 0.0)
+    edge = edge + sigma2 / (2.0 * edge * px_per_mm**2)
+    f = float(np.average(r / edge, weights=r**2))
     return PlanePose(plane.X0 * f, plane.n, plane.e1, plane.e2)
