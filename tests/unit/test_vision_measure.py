@@ -90,7 +90,7 @@ def test_tracking_follows_a_moving_target(cfg, meter):
     pose = np.array([2000.0, 3.0, 4.0, 0.0, 2.0, 2.0])
     meter.measure(render_frame(cfg, pose, rng, Effects()))
     for _ in range(3):
-        pose = pose + [10.0, 0.2, -0.1, 0.0, 0.02, -0.02]  # 10 mm closer per frame
+        pose = np.add(pose, [10.0, 0.2, -0.1, 0.0, 0.02, -0.02])  # 10 mm closer per frame
         r = meter.track(render_frame(cfg, pose, rng, Effects()))
         assert r.stage == "track"
         err = errors(r, pose)
