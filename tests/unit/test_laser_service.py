@@ -1,0 +1,102 @@
+"""The laser service over a real Zenoh session on loopback: raw in, stamped normals out."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from gateway.config import load_config
+from gateway.messaging import KeySpace, decode, encode, open_session
+from gateway.messaging.laser import LaserNormal
+from vision.laser.normal import NormalEstimator
+from vision.laser.sensors import SimulatedSensors
+from vision.laser.service import LaserService, SimulatedSource, raw_message
+from vision.laser.surfaces import Surface, facing_pose
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def zcfg():
+    return load_config(overrides={"zenoh": {"endpoint": f"tcp/127.0.0.1:{_free_port()}"}})
+
+
+def _collect(session, key, n, timeout=10.0):
+    got, done = [], threading.Event()
+
+    def on(sample):
+        got.append(sample.payload.to_bytes())
+        if len(got) >= n:
+            done.set()
+
+    sub = session.declare_subscriber(key, on)
+    return got, done, sub
+
+
+def test_service_turns_raw_into_stamped_normals(zcfg):
+    keys = KeySpace(zcfg.cell_id)
+    sim = SimulatedSensors.from_config(zcfg.laser, seed=2)
+    rot, t = facing_pose(85.0, 3.0, 40.0)
+    plate = Surface.plate(rotation=rot, translation=t)
+    service = LaserService(zcfg, NormalEstimator.from_config(zcfg.laser, sim.truth))
+    stop = threading.Event()
+    with open_session(zcfg, hub=True) as hub:
+        got, done, _sub = _collect(hub, keys.laser_normal, 3)
+        worker = threading.Thread(target=service.serve, args=(stop,), daemon=True)
+        worker.start()
+        try:
+            pub = hub.declare_publisher(keys.laser_raw)
+            deadline = time.time() + 10.0
+            seq = 0
+            # Publish until the service (connecting in its thread) answers: three valid, one missing reading.
+            while not done.is_set() and time.time() < deadline:
+                readings = sim.read(plate)
+                if seq == 1:
+                    readings[3] = np.nan
+                pub.put(encode(raw_message(readings, 1000.0 + seq, seq)))
+                pub.put(b'{"stamp": 1, "seq": 0, "readings_mm": [1, 2]}')  # invalid: counted, never used
+                seq += 1
+                done.wait(0.2)
+        finally:
+            stop.set()
+            worker.join(5.0)
+    assert done.is_set(), "no normals came back over Zenoh"
+    msgs = [decode(LaserNormal, p) for p in got]
+    assert service.rejected >= 1
+    by_raw = {m.raw_seq: m for m in msgs}
+    for m in msgs:
+        assert m.stamp == pytest.approx(1000.0 + m.raw_seq)  # the readings' stamp, not the sending time
+        if m.valid:
+            assert m.tilt_deg == pytest.approx(3.0, abs=0.05) and m.normal[2] < 0
+    if 1 in by_raw:
+        assert not by_raw[1].valid and by_raw[1].reason.startswith("sensor 4: no reading")
+
+
+def test_service_polls_a_driver_and_publishes_both(zcfg):
+    keys = KeySpace(zcfg.cell_id)
+    sim = SimulatedSensors.from_config(zcfg.laser, seed=2)
+    rot, t = facing_pose(90.0)
+    source = SimulatedSource(sim, Surface.plate(rotation=rot, translation=t))
+    service = LaserService(zcfg, NormalEstimator.from_config(zcfg.laser, sim.truth))
+    stop = threading.Event()
+    with open_session(zcfg, hub=True) as hub:
+        normals, done, _s1 = _collect(hub, keys.laser_normal, 2)
+        raws, _, _s2 = _collect(hub, keys.laser_raw, 1)
+        worker = threading.Thread(target=service.serve, args=(stop, source, 50.0), daemon=True)
+        worker.start()
+        try:
+            done.wait(10.0)
+        finally:
+            stop.set()
+            worker.join(5.0)
+    assert done.is_set() and raws
+    m = decode(LaserNormal, normals[-1])
+    assert m.valid and m.tilt_deg < 0.05
