@@ -127,7 +127,7 @@ def write_csv(plan: Plan, out: Path) -> None:
 
 
 def plot(plan: Plan, out: Path) -> None:
-    """Paper figs. 6 and 7 (the path in X-Z and X-Y, frame A) plus axis velocity and acceleration vs limits."""
+    """Paper figs. 6 and 7 (the path in X-Z and X-Y, frame A), axis velocity and acceleration vs limits."""
     import matplotlib
 
     matplotlib.use("Agg")
