@@ -68,7 +68,9 @@ class CalibrationLimitsConfig(Section):
     spread (max - min) of every sensor's readings, mm. max_condition: largest condition number of the
     column-equilibrated design matrix. max_rms_mm: largest RMS plane residual, mm (above it the data
     are inconsistent). max_direction_sigma_deg / max_spot_sigma_mm: largest predicted standard
-    deviation of a beam direction and of a spot at the working stand-off.
+    deviation of a beam direction and of a spot at the working stand-off. max_norm_error: largest
+    | |u| - 1 | of the linear solution's direction (it ignores the unit constraint, so a large
+    departure means data that do not fit together or do not determine the beam).
     """
 
     min_poses: Annotated[int, Field(ge=6)] = 10
@@ -77,7 +79,8 @@ class CalibrationLimitsConfig(Section):
     max_condition: PositiveFloat = 1000.0
     max_rms_mm: PositiveFloat = 0.02
     max_direction_sigma_deg: PositiveFloat = 0.1
-    max_spot_sigma_mm: PositiveFloat = 0.01
+    max_spot_sigma_mm: PositiveFloat = 0.025
+    max_norm_error: PositiveFloat = 0.05
 
 
 class ToolFrameConfig(Section):

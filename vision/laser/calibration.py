@@ -114,7 +114,7 @@ def calibrate(
         )
     origins, directions, fits = [], [], []
     for i in range(n_sensors):
-        p, u, fit = _fit_sensor(data.normals, data.d, data.readings[:, i], lw[i], conds[i], i)
+        p, u, fit = _fit_sensor(data.normals, data.d, data.readings[:, i], lw[i], conds[i], i, limits)
         origins.append(p)
         directions.append(u)
         fits.append(fit)
@@ -200,16 +200,18 @@ def _tangent_basis(u: np.ndarray) -> np.ndarray:
     return vt[1:]
 
 
-def _fit_sensor(normals, d, readings, lw, cond, index) -> tuple[np.ndarray, np.ndarray, SensorFit]:
+def _fit_sensor(
+    normals, d, readings, lw, cond, index, limits: CalibrationLimitsConfig
+) -> tuple[np.ndarray, np.ndarray, SensorFit]:
     l0 = float(readings.mean())
     a = _design(normals, readings, l0)
     x_lin, *_ = np.linalg.lstsq(a, d, rcond=None)
     s0, v = x_lin[:3], x_lin[3:]
     norm_v = float(np.linalg.norm(v))
-    if not 0.9 < norm_v < 1.1:
+    if abs(norm_v - 1.0) > limits.max_norm_error:
         raise CalibrationRefused(
             f"inconsistent data: sensor {index + 1} linear solution has |u| = {norm_v:.3f}, expected 1 "
-            "(readings and planes do not belong together)"
+            "(readings and planes do not belong together, or too few poses)"
         )
     u0 = v / norm_v
     basis = _tangent_basis(u0)
