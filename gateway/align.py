@@ -13,12 +13,22 @@ until the tilt is within tolerance. Measurement or kinematics errors of one step
 next, because every step starts from a fresh measurement.
 
 The daemon provides a Motion (its normal real-time path, with limits checked every cycle) and a
-NormalSource (the latest valid normal taken after the call began); `align` needs nothing else.
+NormalSource (ZenohNormals: the first normal measured after the call began); `align` needs nothing
+else. The daemon's `align` command:
+
+    normals = ZenohNormals(session, KeySpace(cfg.cell_id))
+    result = align(motion, normals, PosePlatform.from_config(cfg), ToolFrame.from_config(cfg.laser),
+                   cfg.laser.align.tolerance_deg, cfg.laser.align.max_steps, report=publish_step,
+                   max_step_deg=cfg.laser.align.max_step_deg, timeout_s=cfg.laser.align.timeout_s)
+    reply(result.to_json())
 """
 
 from __future__ import annotations
 
+import logging
 import math
+import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -28,7 +38,10 @@ from scipy.spatial.transform import Rotation
 
 from gateway.config.laser import LaserConfig
 from gateway.kinematics import KinematicsError, PosePlatform
+from gateway.messaging import KeySpace, MessageError, decode
 from gateway.messaging.laser import LaserNormal
+
+log = logging.getLogger(__name__)
 
 
 class AlignError(ValueError):
@@ -217,6 +230,42 @@ def align(
         except (TimeoutError, RuntimeError, ValueError) as exc:
             return stop(False, msg.tilt_deg, f"step {k}: move failed: {exc}")
     raise AssertionError("unreachable")
+
+
+class ZenohNormals:
+    """NormalSource over Zenoh: the laser service's `cell/<id>/laser/normal`, validated on receipt.
+
+    measure() returns the first message measured (stamp) after the call began, valid or not (the
+    loop reports an invalid one); payloads that fail validation are counted and never returned.
+    """
+
+    def __init__(self, session, keys: KeySpace):
+        self._cond = threading.Condition()
+        self._latest: LaserNormal | None = None
+        self.rejected = 0
+        self._sub = session.declare_subscriber(keys.laser_normal, self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        try:
+            msg = decode(LaserNormal, sample.payload.to_bytes())
+        except MessageError as exc:
+            self.rejected += 1
+            log.warning("rejected laser normal (%d so far): %s", self.rejected, exc)
+            return
+        with self._cond:
+            self._latest = msg
+            self._cond.notify_all()
+
+    def measure(self, timeout_s: float) -> LaserNormal:
+        start = time.time()
+        with self._cond:
+            fresh = lambda: self._latest is not None and self._latest.stamp >= start  # noqa: E731
+            if not self._cond.wait_for(fresh, timeout_s):
+                raise TimeoutError(f"no laser normal measured within {timeout_s:g} s")
+            return self._latest
+
+    def close(self) -> None:
+        self._sub.undeclare()
 
 
 class SimulatedMotion:

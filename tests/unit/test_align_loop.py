@@ -192,3 +192,46 @@ def test_aligned_pose_pivots_about_the_drilling_point(cfg, tilt, az, px, py):
     np.testing.assert_allclose(new[:3] + r1.apply(in_target), p_a, atol=1e-9)
     n_after = r1.apply(r0.inv().apply(tool.rotation.apply(n)))
     np.testing.assert_allclose(n_after, tool.rotation.apply([0, 0, -1.0]), atol=1e-9)
+
+
+def test_zenoh_normals_waits_for_a_fresh_valid_message():
+    import socket
+    import threading
+    import time
+
+    from gateway.align import ZenohNormals
+    from gateway.config import load_config
+    from gateway.messaging import KeySpace, encode, open_session
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    zcfg = load_config(overrides={"zenoh": {"endpoint": f"tcp/127.0.0.1:{port}"}})
+    keys = KeySpace(zcfg.cell_id)
+    with open_session(zcfg, hub=True) as hub:
+        normals = ZenohNormals(hub, keys)
+        pub = hub.declare_publisher(keys.laser_normal)
+        stale = LaserNormal(
+            stamp=1.0,
+            seq=0,
+            normal=[0, 0, -1.0],
+            tilt_deg=0.0,
+            residual_mm=0.0,
+            valid=True,
+            reason="ok",
+            method="plane",
+            point_mm=[0, 0, 85.0],
+        )
+
+        def later():
+            time.sleep(0.3)
+            pub.put(encode(stale))  # measured long ago: ignored
+            pub.put(b'{"stamp": 1}')  # invalid: counted
+            pub.put(encode(stale.model_copy(update={"stamp": time.time(), "seq": 1, "tilt_deg": 0.2})))
+
+        threading.Thread(target=later, daemon=True).start()
+        got = normals.measure(5.0)
+        assert got.seq == 1 and got.tilt_deg == 0.2 and normals.rejected == 1
+        with pytest.raises(TimeoutError, match=r"within 0\.2 s"):
+            normals.measure(0.2)
+        normals.close()
