@@ -7,7 +7,8 @@ Causes (`Fault.kind`):
 - drive_fault: a drive's statusword shows FAULT while it should be enabled.
 - following_error: |commanded - actual| beyond the axis's following_error_window (the gateway's own
   window, independent of the drive's 0x6065).
-- feedback: no TPDO position from a drive for gateway.feedback_loss_cycles cycles.
+- feedback: no TPDO position from a drive for gateway.feedback_loss_cycles cycles (not checked
+  on a stepped clock, where the loop waits for the TPDOs).
 - overrun: gateway.overrun_limit consecutive cycles whose work ran past the deadline.
 - limit: a target that is, or within gateway.limit_margin_cycles would be, beyond an axis limit
   (checked by the loop's IK/limit step, reported through the same Fault).
@@ -41,13 +42,13 @@ class Fault:
 class Supervisor:
     """Per-cycle checks against the config's windows and timeouts."""
 
-    def __init__(self, cfg: CellConfig, feedback_loss_cycles: int = 10):
+    def __init__(self, cfg: CellConfig):
         g = cfg.gateway
         self.heartbeat_timeout_ns = int(g.heartbeat_timeout_ms * 1e6)
         self.heartbeat_timeout_ms = g.heartbeat_timeout_ms
         self.window = [cfg.axes[n].following_error_window for n in AXIS_NAMES]
         self.overrun_limit = g.overrun_limit
-        self.feedback_loss_cycles = feedback_loss_cycles
+        self.feedback_loss_cycles = g.feedback_loss_cycles
 
     def check(
         self,

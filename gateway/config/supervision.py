@@ -23,6 +23,7 @@ class GatewayConfig(Section):
     rt_priority: SCHED_FIFO priority of the loop thread (1..99), 0 = normal scheduling.
     spin_us: the loop sleeps to this long before each deadline, then spins on the clock, us.
     overrun_limit: this many consecutive overrun cycles is a fault.
+    feedback_loss_cycles: this many cycles without a drive's position TPDO is a fault.
     stop_time_s: duration of a controlled stop (pause, fault) along the path, s; 0 = derived from
       each axis's vmax / amax.
     limit_margin_cycles: a target that would cross an axis limit within this many cycles at the
@@ -45,6 +46,7 @@ class GatewayConfig(Section):
     rt_priority: Annotated[int, Field(ge=0, le=99)] = 0
     spin_us: Annotated[float, Field(ge=0, le=5000)] = 200.0
     overrun_limit: Annotated[int, Field(ge=1)] = 5
+    feedback_loss_cycles: Annotated[int, Field(ge=1)] = 10
     stop_time_s: Annotated[float, Field(ge=0, le=30)] = 0.0
     limit_margin_cycles: Annotated[int, Field(ge=0, le=1000)] = 5
     status_hz: Annotated[float, Field(ge=1, le=200)] = 20.0

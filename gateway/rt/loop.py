@@ -27,6 +27,7 @@ from __future__ import annotations
 import gc
 import logging
 import math
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -46,6 +47,8 @@ log = logging.getLogger(__name__)
 _STATE_INDEX = {s: i for i, s in enumerate(STATES)}
 _HIST = 8
 _SETTLE_S = 5.0
+_STATUS_WINDOW = 2048
+_SWITCH_INTERVAL_S = 0.0005
 
 
 class CommandError(ValueError):
@@ -65,6 +68,8 @@ class Job:
     paused_at: dict | None = None
     started: float = field(default_factory=time.time)
     ended: float | None = None
+    playbacks: list = field(default_factory=list)
+    """One Playback per plan, built before the job starts (never in the cycle)."""
 
     def as_dict(self, playback: Playback | None) -> dict:
         out = {
@@ -155,6 +160,7 @@ class RtLoop:
         if realtime:
             self.scheduling = set_realtime(self.cfg.gateway.rt_priority)
             self.event("loop_start", scheduling=self.scheduling, cycle_ms=self.cfg.cycle_ms)
+            sys.setswitchinterval(_SWITCH_INTERVAL_S)  # other Python threads yield the GIL sooner
         gc.collect()
         gc.freeze()  # everything alive now is never scanned again
         gc_was = gc.isenabled()
@@ -310,7 +316,7 @@ class RtLoop:
                 return
             if job is not None and job.phase + 1 < len(job.plans):
                 job.phase += 1
-                self.playback = Playback(job.plans[job.phase], self.cycle_s, name=job.name)
+                self.playback = job.playbacks[job.phase]
                 self.event("job_phase", job=job.name, phase=job.phase)
                 return
             final = pb.q[-1]
@@ -383,19 +389,21 @@ class RtLoop:
             return list(self.actual_q)
 
     def start_job(self, job: Job) -> None:
+        job.playbacks = [Playback(p, self.cycle_s, name=job.name) for p in job.plans]
         with self.lock:
             self._require("start a job", "IDLE")
             self.job = job
-            self.playback = Playback(job.plans[0], self.cycle_s, name=job.name)
+            self.playback = job.playbacks[0]
             self._settle_cycles = 0
             self._set_state("RUNNING", job=job.name)
             self.event("job_start", job=job.name, phases=len(job.plans))
 
     def move(self, plan, name: str = "move") -> None:
+        playback = Playback(plan, self.cycle_s, name=name)
         with self.lock:
             self._require("move", "IDLE")
             self.job = None
-            self.playback = Playback(plan, self.cycle_s, name=name)
+            self.playback = playback
             self._set_state("MOVING", move=name)
 
     def pause(self) -> None:
@@ -415,15 +423,18 @@ class RtLoop:
                 raise CommandError(f"cannot resume: axes not enabled: {', '.join(off)}")
             path = self._rejoin_to or self.playback
             q_path, _ = path.sample(path.u)
-            if any(abs(a - b) > t for a, b, t in zip(self.actual_q, q_path, self.end_tol)):
-                self._rejoin_to = path
-                self.playback = Playback(
-                    joint_move(self.platform, self.cfg, self.actual_q, q_path), self.cycle_s, name="rejoin"
-                )
-                self.event("rejoin", to_index=path.u, seconds=self.playback.n * self.cycle_s)
+            q_now = list(self.actual_q)
+        rejoin = None
+        if any(abs(a - b) > t for a, b, t in zip(q_now, q_path, self.end_tol)):
+            move = joint_move(self.platform, self.cfg, q_now, q_path)  # planned outside the lock
+            rejoin = Playback(move, self.cycle_s, name="rejoin")
+        with self.lock:
+            self._require("resume", "PAUSED")
+            if rejoin is not None:
+                self._rejoin_to, self.playback = path, rejoin
+                self.event("rejoin", to_index=path.u, seconds=rejoin.n * self.cycle_s)
             else:
-                self._rejoin_to = None
-                self.playback = path
+                self._rejoin_to, self.playback = None, path
                 path.ramp_to(1.0, self._start_cycles())
             self.override = [None] * 5
             if self.job is not None:
@@ -491,12 +502,18 @@ class RtLoop:
                     "enabled": self.enabled[i],
                 }
             job = self.job.as_dict(self.playback) if self.job is not None else None
-            return {
+            out = {
                 "state": self.state,
                 "fault": self.fault.as_dict() if self.fault else None,
                 "axes": axes,
                 "job": job,
                 "pose": [v if math.isfinite(v) else None for v in self.pose],
                 "correction": list(self.correction),
-                "cycle": {"count": self.cycle, "period_ms": self.cfg.cycle_ms, **self.stats.summary()},
             }
+        # outside the lock: the loop must never wait for statistics
+        out["cycle"] = {
+            "count": self.cycle,
+            "period_ms": self.cfg.cycle_ms,
+            **self.stats.summary(_STATUS_WINDOW),
+        }
+        return out

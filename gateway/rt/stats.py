@@ -37,10 +37,13 @@ class CycleStats:
             self._cpu1 = time.thread_time_ns()
             self._wall1 = time.monotonic_ns()
 
-    def summary(self) -> dict:
-        n = min(self.cycles, len(self._jitter))
-        jit = np.abs(self._jitter[:n]) / 1000.0
-        busy = self._busy[:n] / 1000.0
+    def summary(self, window: int | None = None) -> dict:
+        """Statistics over the last `window` cycles (default: all the ring holds); counters are totals."""
+        n = min(self.cycles, len(self._jitter), window or len(self._jitter))
+        end = self.cycles % len(self._jitter)
+        idx = np.arange(end - n, end) % len(self._jitter)
+        jit = np.abs(self._jitter[idx]) / 1000.0
+        busy = self._busy[idx] / 1000.0
         wall = self._wall1 - self._wall0
 
         def pct(a, q):

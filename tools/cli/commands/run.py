@@ -23,6 +23,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="SCHED_FIFO priority of the loop thread (overrides gateway.rt_priority; 0 = off)",
     )
+    p.add_argument(
+        "--sim-drives",
+        action="store_true",
+        help="also run the simulated drives in this process (virtual bus only: the cell without CAN)",
+    )
     p.set_defaults(func=run)
 
 
@@ -38,6 +43,6 @@ def run(args: argparse.Namespace) -> int:
         cfg = load_config(args.config, overrides={"gateway": {"rt_priority": args.rt_priority}})
     setup_logging()
     try:
-        return run_daemon(cfg)
+        return run_daemon(cfg, sim_drives=args.sim_drives)
     except (MasterError, TimeoutError) as exc:
         raise CliError(str(exc)) from None
