@@ -156,3 +156,18 @@ def test_good_small_path_plans(cfg, tmp_path):
     f.write_text(GOOD)
     plan = plan_path(cfg, f)
     assert plan.duration > 0 and plan.corridor_mm <= cfg.trajectory.corridor_mm
+
+
+def test_cli_impossible_limits_exit_2(tmp_path, capsys):
+    import yaml
+
+    from gateway.config import DEFAULT_CONFIG
+
+    data = yaml.safe_load(DEFAULT_CONFIG.read_text())
+    data["axes"]["X"]["vmax"] = 0.5
+    data["trajectory"]["path"] = str(DEFAULT_CONFIG.parent / data["trajectory"]["path"])
+    cfg_file = tmp_path / "slow.yaml"
+    cfg_file.write_text(yaml.safe_dump(data))
+    assert main(["plan", "--config", str(cfg_file), "--out", str(tmp_path / "o.csv")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "max_duration_s" in err and "\n" not in err
