@@ -13,6 +13,8 @@ cylindrical (convex toward the tool), tilt uniform in 0-10 deg at a random azimu
 stand-off +-2 mm, sensor noise 0.1, 0.5, 1, 2 um; the error of each method's normal against the
 true normal at the drilling point: RMS, p99 and max (deg). `radius` knows the panel's radius (and
 the cylinder's axis) from CAD. targets: the brief's figures and whether each is met.
+calibration_30_linearity_0.02pct_fso: the 30-pose calibration again with the sensors' linearity
+error (+-0.02% FSO, uncorrected) added to the readings.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ POSES = (6, 12, 30, 60)
 RADII = (None, 2000.0, 500.0, 200.0)
 NOISE_UM = (0.1, 0.5, 1.0, 2.0)
 TRACKER_MM, TRACKER_DEG = 0.005, 0.005
+LINEARITY = 0.0002  # +-0.02% FSO, the paper's figure for Keyence LK sensors
 RELAXED = CalibrationLimitsConfig(
     min_poses=6,
     min_tilt_deg=0.01,
@@ -71,11 +74,10 @@ def _stats(values, scale=1.0) -> dict:
     return {"rms": float(np.sqrt(np.mean(v * v))), "p99": float(np.percentile(v, 99)), "max": float(v.max())}
 
 
-def bench_calibration(cfg, trials: int, rng) -> dict:
-    laser = cfg.laser
+def bench_calibration(laser, trials: int, rng, poses=POSES) -> dict:
     nominal = SensorArray.nominal(laser)
     out = {}
-    for n in POSES:
+    for n in poses:
         plan = plan_poses(nominal, n, working_standoff_mm=laser.standoff_mm)
         res = {"lsq": ([], []), "paper6": ([], [])}
         refused = 0
@@ -153,7 +155,12 @@ def main() -> None:
     cfg = load_config(args.config)
     rng = np.random.default_rng(args.seed)
     t0 = time.perf_counter()
-    cal = bench_calibration(cfg, args.trials, rng)
+    cal = bench_calibration(cfg.laser, args.trials, rng)
+    # The same at 30 poses with the sensors' +-0.02% FSO linearity error left uncorrected.
+    lin_laser = cfg.laser.model_copy(
+        update={"sim": cfg.laser.sim.model_copy(update={"linearity_fso": LINEARITY})}
+    )
+    lin = bench_calibration(lin_laser, max(args.trials // 2, 1), rng, poses=(30,))["30"]
     t1 = time.perf_counter()
     normal = bench_normals(cfg, args.samples, rng)
     t2 = time.perf_counter()
@@ -192,6 +199,7 @@ def main() -> None:
                     "normal_samples": args.samples * len(NOISE_UM),
                 },
                 "calibration": cal,
+                "calibration_30_linearity_0.02pct_fso": {m: lin[m] for m in ("lsq", "paper6")},
                 "normal": normal,
                 "targets": targets,
                 "runtime_s": {"calibration": round(t1 - t0, 2), "normal": round(t2 - t1, 2)},
