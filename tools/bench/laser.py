@@ -8,11 +8,12 @@ with random mounting errors from laser.sim), laser-tracker noise 5 um on the pla
 (um, 3-D) and of the beam direction (deg), RMS and max over sensors and trials, for `lsq` (limits
 relaxed so that it always answers; `refused` counts how often the default limits would refuse) and
 for `paper6` (the first six poses).
-normal: one rig calibrated from 30 poses; panels flat, R 2000, 500, 200 mm, spherical and
+normal: `rigs` simulated rigs, each calibrated from 30 poses; panels flat, R 2000, 500, 200 mm, spherical and
 cylindrical (convex toward the tool), tilt uniform in 0-10 deg at a random azimuth, working
 stand-off +-2 mm, sensor noise 0.1, 0.5, 1, 2 um; the error of each method's normal against the
 true normal at the drilling point: RMS, p99 and max (deg). `radius` knows the panel's radius (and
-the cylinder's axis) from CAD. targets: the brief's figures and whether each is met.
+the cylinder's axis) from CAD; `radius_cad_5pct_3deg` is the same with CAD 5% off in radius and
+3 deg off in the cylinder's axis. targets: the brief's figures and whether each is met.
 calibration_30_linearity_0.02pct_fso: the 30-pose calibration again with the sensors' linearity
 error (+-0.02% FSO, uncorrected) added to the readings.
 """
@@ -27,10 +28,12 @@ import sys
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
 
 import argparse  # noqa: E402
+import itertools  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
 
 from gateway.config import load_config  # noqa: E402
 from gateway.config.laser import CalibrationLimitsConfig, PanelConfig  # noqa: E402
@@ -45,6 +48,8 @@ POSES = (6, 12, 30, 60)
 RADII = (None, 2000.0, 500.0, 200.0)
 NOISE_UM = (0.1, 0.5, 1.0, 2.0)
 TRACKER_MM, TRACKER_DEG = 0.005, 0.005
+CAD_ERR = "radius_cad_5pct_3deg"  # the radius method when CAD is 5% off in radius and 3 deg in axis
+SKEW = Rotation.from_euler("z", 3.0, degrees=True)
 LINEARITY = 0.0002  # +-0.02% FSO, the paper's figure for Keyence LK sensors
 RELAXED = CalibrationLimitsConfig(
     min_poses=6,
@@ -106,41 +111,44 @@ def bench_calibration(laser, trials: int, rng, poses=POSES) -> dict:
     return out
 
 
-def bench_normals(cfg, samples: int, rng) -> dict:
-    laser = cfg.laser
-    nominal = SensorArray.nominal(laser)
+def _rig(laser, nominal, rng):
+    """A simulated rig (mounting errors) and its 30-pose calibration."""
     truth = nominal.perturbed(laser.sim.mounting_mm, laser.sim.mounting_deg, rng)
     sim = SimulatedSensors(truth, laser.sim.noise_mm, 0.0, rng)
     plan = plan_poses(nominal, 30, working_standoff_mm=laser.standoff_mm)
     data = simulate_planes(sim, plan.poses, TRACKER_MM, TRACKER_DEG, rng)
-    cal = calibrate(
-        data, truth.range_mm, "lsq", laser.calibration_limits, _working(nominal, laser.standoff_mm)
-    )
+    working = _working(nominal, laser.standoff_mm)
+    return truth, calibrate(data, truth.range_mm, "lsq", laser.calibration_limits, working)
+
+
+def bench_normals(cfg, samples: int, rigs: int, rng) -> dict:
+    laser = cfg.laser
+    nominal = SensorArray.nominal(laser)
+    calibrated = [_rig(laser, nominal, rng) for _ in range(rigs)]
     out: dict = {}
     for shape in ("sphere", "cylinder"):
         for radius in RADII:
             if radius is None and shape == "cylinder":
                 continue
             name = "flat" if radius is None else f"{shape}_{radius:g}"
-            errs = {m: [] for m in METHODS}
-            for noise_um in NOISE_UM:
+            errs = {m: [] for m in (*METHODS, CAD_ERR)}
+            for (truth, cal), noise_um, _ in itertools.product(calibrated, NOISE_UM, range(samples)):
                 reader = SimulatedSensors(truth, noise_um / 1000.0, 0.0, rng)
-                for _ in range(samples):
-                    tilt, az = rng.uniform(0.0, 10.0), rng.uniform(0.0, 360.0)
-                    rot, t = facing_pose(laser.standoff_mm + rng.uniform(-2.0, 2.0), tilt, az)
-                    if radius is None:
-                        surf, panel = (
-                            Surface.plate(rotation=rot, translation=t),
-                            PanelConfig(shape="sphere", radius_mm=1e9),
-                        )
-                    else:
-                        surf = getattr(Surface, shape)(radius, rotation=rot, translation=t)
-                        panel = PanelConfig(shape=shape, radius_mm=radius, axis=list(rot.apply([1.0, 0, 0])))
-                    true_n = surf.normal_at(surf.drill_point())
-                    readings = reader.read(surf)
-                    for m in METHODS:
-                        est = NormalEstimator(cal.sensors, m, laser.mls_scale_mm, panel).estimate(readings)
-                        errs[m].append(np.degrees(np.arccos(min(1.0, float(est.normal @ true_n)))))
+                tilt, az = rng.uniform(0.0, 10.0), rng.uniform(0.0, 360.0)
+                rot, t = facing_pose(laser.standoff_mm + rng.uniform(-2.0, 2.0), tilt, az)
+                if radius is None:
+                    surf = Surface.plate(rotation=rot, translation=t)
+                    panel = cad = PanelConfig(shape="sphere", radius_mm=1e9)
+                else:
+                    surf = getattr(Surface, shape)(radius, rotation=rot, translation=t)
+                    axis = rot.apply([1.0, 0, 0])
+                    panel = PanelConfig(shape=shape, radius_mm=radius, axis=list(axis))
+                    cad = PanelConfig(shape=shape, radius_mm=1.05 * radius, axis=list(SKEW.apply(axis)))
+                true_n = surf.normal_at(surf.drill_point())
+                readings = reader.read(surf)
+                for label, m, p in [*((m, m, panel) for m in METHODS), (CAD_ERR, "radius", cad)]:
+                    est = NormalEstimator(cal.sensors, m, laser.mls_scale_mm, p).estimate(readings)
+                    errs[label].append(np.degrees(np.arccos(min(1.0, float(est.normal @ true_n)))))
             out[name] = {m: _stats(e) for m, e in errs.items()}
     return out
 
@@ -149,7 +157,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=None)
     ap.add_argument("--trials", type=int, default=20, help="simulated rigs per pose count")
-    ap.add_argument("--samples", type=int, default=60, help="panel poses per radius and noise level")
+    ap.add_argument("--samples", type=int, default=15, help="panel poses per rig, radius and noise level")
+    ap.add_argument("--rigs", type=int, default=4, help="simulated, calibrated rigs for the normals")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
     cfg = load_config(args.config)
@@ -162,7 +171,7 @@ def main() -> None:
     )
     lin = bench_calibration(lin_laser, max(args.trials // 2, 1), rng, poses=(30,))["30"]
     t1 = time.perf_counter()
-    normal = bench_normals(cfg, args.samples, rng)
+    normal = bench_normals(cfg, args.samples, args.rigs, rng)
     t2 = time.perf_counter()
     c30 = cal["30"]["lsq"]
     ge500 = [k for k in normal if k == "flat" or float(k.split("_")[1]) >= 500]
@@ -196,7 +205,8 @@ def main() -> None:
                     "mounting_error": {"mm": cfg.laser.sim.mounting_mm, "deg": cfg.laser.sim.mounting_deg},
                     "standoff_mm": cfg.laser.standoff_mm,
                     "trials": args.trials,
-                    "normal_samples": args.samples * len(NOISE_UM),
+                    "normal_rigs": args.rigs,
+                    "normal_samples_per_panel": args.samples * args.rigs * len(NOISE_UM),
                 },
                 "calibration": cal,
                 "calibration_30_linearity_0.02pct_fso": {m: lin[m] for m in ("lsq", "paper6")},
