@@ -74,6 +74,25 @@ class Unfolding:
         self.phi = np.linspace(0, 2 * np.pi, n_angles, endpoint=False)
         self.R, self.PHI = np.meshgrid(self.rho, self.phi)
 
+    def normalize(self, D: np.ndarray, J: np.ndarray | None = None):
+        """Scale each row's segment of each band to run from 0 to 1 between its own end levels.
+
+        Uneven light multiplies and offsets the rows differently, which adds rank the nuclear norm
+        would try to remove by moving the pose (a bias); normalizing locally, as an edge detector
+        does, leaves the rows of the true pose identical (rank one)."""
+        D = D.copy()
+        J = None if J is None else J.copy()
+        for k in np.unique(self.band):
+            cols = np.flatnonzero(self.band == k)
+            lo = D[:, cols[:2]].mean(axis=1, keepdims=True)
+            hi = D[:, cols[-2:]].mean(axis=1, keepdims=True)
+            span = hi - lo
+            span = np.where(np.abs(span) < 1.0, np.copysign(1.0, span), span)
+            D[:, cols] = (D[:, cols] - lo) / span
+            if J is not None:
+                J[:, cols] /= span[..., None]
+        return D, J
+
     def pixels(self, plane: PlanePose, cam: Camera) -> np.ndarray:
         return cam.project(plane.points(self.R, self.PHI))
 
@@ -166,6 +185,7 @@ def refine(
         colmean = np.nanmean(np.where(valid, D, np.nan), axis=0)
         D = np.where(valid, D, colmean[None, :])
         J = np.where(valid[..., None], np.nan_to_num(J), 0.0)
+        D, J = grid.normalize(D, J)
         # TILT's normalization (D / ||D||_F, and its Jacobian) so shrinking contrast is no solution.
         nD = np.linalg.norm(D)
         Dn = D / nD
