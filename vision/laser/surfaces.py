@@ -123,8 +123,9 @@ class Surface:
 def facing_pose(standoff_mm: float, tilt_deg: float = 0.0, azimuth_deg: float = 0.0, offset_mm=(0.0, 0.0)):
     """Pose (R, t) that puts a surface's local origin on the tool axis at `standoff_mm`, tilted.
 
-    The local +Z (normal) faces the tool (-Z_tool) and is then tilted by `tilt_deg` about the
-    in-plane axis at `azimuth_deg` from +X_tool. `offset_mm` shifts the origin in X, Y of the tool.
+    The local +Z (normal) faces the tool (-Z_tool) and is then tilted by `tilt_deg` so that the
+    surface's side toward `azimuth_deg` (from +X_tool about +Z_tool) comes nearer the tool.
+    `offset_mm` shifts the origin in X, Y of the tool.
     """
     az = np.radians(azimuth_deg)
     axis = np.array([-np.sin(az), np.cos(az), 0.0])

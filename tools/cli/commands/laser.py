@@ -248,8 +248,8 @@ def run_plan(args: argparse.Namespace) -> int:
         obj,
         args.json,
         lambda o: (
-            "Tilt the plate by `tilt` about the in-plate axis at `azimuth` (from +X_tool, normal"
-            " toward the tool) and set it at `stand-off` on the tool axis; expect readings near these.\n"
+            "Tilt the plate by `tilt`, its side toward `azimuth` (deg from +X_tool about +Z_tool) nearer the"
+            " tool, and set it at `stand-off` on the tool axis; expect readings near these.\n"
             + table(rows, ("pose", "tilt deg", "azimuth deg", "stand-off mm", "expected L1..L4 mm"))
             + f"\npredicted at {args.noise_um:g} um tracker noise: spot sigma {o['spot_sigma_um']:.1f} um,"
             f" direction sigma {o['direction_sigma_deg']:.3f} deg, condition {o['condition']:.1f}"
