@@ -16,6 +16,7 @@ from .normal import NormalEstimator
 from .planes import PlaneData
 from .planner import PlatePose
 from .sensors import SimulatedSensors
+from .service import normal_message
 from .surfaces import Surface
 
 
@@ -91,8 +92,6 @@ class PanelLaser:
         return self.sim.read(self.surface())
 
     def measure(self, timeout_s: float = 1.0) -> LaserNormal:
-        from .service import normal_message
-
         stamp = time.time()
         msg = normal_message(self.estimator.estimate(self.readings()), stamp, self.seq)
         self.seq += 1
