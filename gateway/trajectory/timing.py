@@ -14,9 +14,11 @@ Pipeline (each step a library made for it, each result checked):
    grid point, which is why it is fast enough for a 3 m path.
 3. Jerk. TOPP-RA's profile is bang-bang in acceleration (infinite jerk at switches). A moving-average
    (FIR) filter of width tau on the path position turns a trapezoidal velocity profile into the
-   jerk-limited double-S profile (Biagiotti and Melchiorri), with jerk <= (acceleration step) / tau;
-   tau = 2 amax / jmax covers a full reversal of the acceleration. It keeps rest at both ends and
-   the path's end point, and costs tau of duration (the price any jerk limit charges).
+   jerk-limited double-S profile (Biagiotti and Melchiorri): each axis's filtered jerk is
+   (a(t) - a(t - tau)) / tau for its raw acceleration a, so tau is the shortest of amax/jmax ..
+   2 amax/jmax (a start from rest .. a full reversal) for which those differences, taken on the raw
+   profile, fit in jmax. It keeps rest at both ends and the path's end point, stays on the path (it
+   only re-times s), and costs tau of duration (the price any jerk limit charges).
 4. Check. Finite differences of the sampled targets against the limits; where the filter's rounding
    or the path's curvature terms (q'' s'^2, q''' s'^3) push an axis over, the velocity limit is
    lowered locally and steps 2-4 repeat (a few rounds at most).
@@ -24,6 +26,7 @@ Pipeline (each step a library made for it, each result checked):
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 
 import numpy as np
@@ -38,7 +41,7 @@ from scipy.spatial import cKDTree
 from gateway.config import AXIS_NAMES, CellConfig
 from gateway.kinematics import KinematicsError, PosePlatform
 
-from .check import TOLERANCE, Limits, peak_ratios, require_within, sample_excess
+from .check import TOLERANCE, Limits, differences, peak_ratios, require_within, sample_excess
 from .errors import TrajectoryError
 from .path import load_path, nacelle_transform, path_in_A
 from .plan import Plan
@@ -50,7 +53,8 @@ GRID_POINTS = 1200
 MAX_ROUNDS = 8
 _SHRINK = 0.995  # aim a little under the limit when lowering the speed locally
 
-toppra.setup_logging("WARNING")
+# toppra logs every solve at INFO/DEBUG; the daemon's log wants only its warnings
+logging.getLogger("toppra").setLevel(logging.WARNING)
 
 
 def plan_path(cfg: CellConfig, path_B=None, progress: Progress | None = None) -> Plan:
@@ -123,17 +127,20 @@ def retime(
     """Path parameter s at every cycle: TOPP-RA, FIR jerk filter, local slow-down until within limits."""
     grid = np.linspace(0.0, geometry.ss_waypoints[-1], GRID_POINTS)
     scale = np.ones(GRID_POINTS)
-    # the filter's jerk is the acceleration step over tau; a step can be a full reversal (2 amax)
-    taps = max(1, int(np.ceil(np.max(2.0 * limits.amax / limits.jmax) / dt)))
+    min_taps = 1
     for round_ in range(MAX_ROUNDS):
         say(0.1 + 0.8 * round_ / MAX_ROUNDS, f"time-optimal profile, round {round_ + 1}")
         sd = _toppra_profile(geometry, grid, scale, limits)
         s_raw = _sample(grid, sd, dt, max_duration_s)
+        taps = max(min_taps, _filter_taps(geometry(s_raw), dt, limits))
         s = _fir(s_raw, taps)
         q = geometry(s)
         excess = sample_excess(q, dt, limits)
         if excess.max() <= 1.0 + TOLERANCE:
             return s
+        jerk = peak_ratios(q, dt, limits)[2].max()
+        if jerk > 1.0 + TOLERANCE:  # the filter's jerk goes as 1/tau: widen it (and slow down below)
+            min_taps = int(np.ceil(taps * jerk / _SHRINK))
         # lower the speed wherever the targets within the filter's reach are over the limit
         reach = maximum_filter1d(excess, size=4 * taps + 1)
         at = np.clip(np.searchsorted(s, grid), 0, len(s) - 1)
@@ -182,6 +189,17 @@ def _sample(grid: np.ndarray, sd: np.ndarray, dt: float, max_duration_s: float) 
     tau = np.minimum(t - t0[i], seg_t[i])
     sdd = (sd[i + 1] ** 2 - sd[i] ** 2) / (2.0 * ds[i])
     return np.minimum(grid[i] + sd[i] * tau + 0.5 * sdd * tau**2, grid[-1])
+
+
+def _filter_taps(q_raw: np.ndarray, dt: float, limits: Limits) -> int:
+    """Shortest FIR width (samples) that brings the raw profile's acceleration steps within jmax."""
+    a = differences(q_raw, dt)[1]
+    shortest = max(1, int(np.ceil(np.max(limits.amax / limits.jmax) / dt)))
+    for taps in np.unique(np.ceil(shortest * np.linspace(1.0, 2.0, 11)).astype(int)):
+        a_ext = np.concatenate([np.zeros((taps, a.shape[1])), a])  # at rest before the profile
+        if (np.abs(a_ext[taps:] - a_ext[:-taps]).max(axis=0) / (taps * dt) <= _SHRINK * limits.jmax).all():
+            return int(taps)
+    return 2 * shortest
 
 
 def _fir(s_raw: np.ndarray, taps: int) -> np.ndarray:
