@@ -235,3 +235,26 @@ def test_zenoh_normals_waits_for_a_fresh_valid_message():
         with pytest.raises(TimeoutError, match=r"within 0\.2 s"):
             normals.measure(0.2)
         normals.close()
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    pose=st.tuples(
+        st.floats(1500, 1700), st.floats(-50, 50), st.floats(1000, 1200), st.floats(-4, 4), st.floats(-15, 15)
+    ),
+    local=st.tuples(st.floats(-20, 20), st.floats(-20, 20)),
+)
+def test_panel_in_tool_frame_matches_the_chain_through_A(cfg, pose, local):
+    from vision.laser.sim import surface_in_tool
+
+    tool = ToolFrame.from_config(cfg.laser)
+    panel = Surface.plate(
+        rotation=FACE_X * Rotation.from_euler("x", 2.0, degrees=True), translation=[1.0, 2.0, 3.0]
+    )
+    pose = np.array(pose)
+    placed = surface_in_tool(panel, pose, tool.rotation, tool.position)
+    x_local = np.array([*local, 0.0])
+    x_target = panel.rotation.apply(x_local) + panel.translation
+    x_a = PosePlatform.rotation(pose).apply(x_target) + pose[:3]
+    x_tool = tool.rotation.inv().apply(x_a - tool.position)
+    np.testing.assert_allclose(placed.rotation.apply(x_local) + placed.translation, x_tool, atol=1e-9)

@@ -100,3 +100,44 @@ def test_service_polls_a_driver_and_publishes_both(zcfg):
     assert done.is_set() and raws
     m = decode(LaserNormal, normals[-1])
     assert m.valid and m.tilt_deg < 0.05
+
+
+def test_cli_simulator_publishes_raw_readings(zcfg, tmp_path):
+    import yaml
+
+    from gateway.config import DEFAULT_CONFIG
+    from tools.cli.main import main
+
+    data = yaml.safe_load(DEFAULT_CONFIG.read_text())
+    data["zenoh"]["endpoint"] = zcfg.zenoh.endpoint
+    data["trajectory"]["path"] = str(DEFAULT_CONFIG.parent / data["trajectory"]["path"])
+    cfg_file = tmp_path / "cell.yaml"
+    cfg_file.write_text(yaml.safe_dump(data))
+    keys = KeySpace(zcfg.cell_id)
+    with open_session(zcfg, hub=True) as hub:
+        got, done, _sub = _collect(hub, keys.laser_raw, 3)
+        argv = [
+            "laser",
+            "simulate",
+            "--config",
+            str(cfg_file),
+            "--surface",
+            "sphere",
+            "--radius",
+            "800",
+            "--tilt-deg",
+            "2",
+            "--publish",
+            "--rate",
+            "50",
+            "--count",
+            "40",
+        ]
+        assert main(argv) == 0
+        done.wait(5.0)
+    assert len(got) >= 3
+    from gateway.messaging.laser import LaserRaw
+
+    raws = [decode(LaserRaw, p) for p in got]
+    assert all(all(v is not None and 80 < v < 160 for v in r.readings_mm) for r in raws)
+    assert [r.seq for r in raws] == sorted(r.seq for r in raws)
