@@ -61,14 +61,22 @@ class Measurement:
     @classmethod
     def from_message(cls, msg: dict[str, Any]) -> Measurement:
         """From a `cell/<id>/vision/pose` payload {stamp, position_mm, rpy_deg: [roll|null, p, y], valid}."""
-        rpy = msg["rpy_deg"]
-        return cls(
-            stamp=float(msg["stamp"]),
-            position_mm=tuple(float(v) for v in msg["position_mm"]),
-            pitch_deg=float(rpy[1]),
-            yaw_deg=float(rpy[2]),
-            valid=bool(msg.get("valid", True)),
-        )
+        try:
+            rpy = msg["rpy_deg"]
+            position = tuple(float(v) for v in msg["position_mm"])
+            if len(position) != 3 or len(rpy) != 3:
+                raise ValueError("position_mm and rpy_deg must have 3 values each")
+            return cls(
+                stamp=float(msg["stamp"]),
+                position_mm=position,
+                pitch_deg=float(rpy[1]),
+                yaw_deg=float(rpy[2]),
+                valid=bool(msg.get("valid", True)),
+            )
+        except KeyError as exc:
+            raise ValueError(f"vision pose message: missing key {exc.args[0]!r}") from None
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"vision pose message: {exc}") from None
 
     def axis(self) -> np.ndarray:
         """Engine axis d_m = RotZ(yaw) RotY(pitch) e_x in B (independent of roll)."""

@@ -190,3 +190,16 @@ def test_scaled_transform_is_a_screw_fraction(rotvec, shift, f):
     assert mm == pytest.approx(f * full_mm, abs=1e-9) and deg == pytest.approx(f * full_deg, abs=1e-9)
     assert np.allclose(scaled(T, p, 1.0), T, atol=1e-9)
     assert np.allclose(scaled(T, p, 0.0), np.eye(4), atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "msg, message",
+    [
+        ({"position_mm": [0, 0, 0], "rpy_deg": [None, 0, 0]}, "missing key 'stamp'"),
+        ({"stamp": 1.0, "position_mm": [0, 0], "rpy_deg": [None, 0, 0]}, "3 values"),
+        ({"stamp": 1.0, "position_mm": [0, 0, 0], "rpy_deg": [None, None, 0]}, "vision pose message"),
+    ],
+)
+def test_malformed_messages_are_one_line_value_errors(msg, message):
+    with pytest.raises(ValueError, match=message):
+        Measurement.from_message(msg)
