@@ -160,9 +160,10 @@ class NormalEstimator:
                     spots,
                 )
         limit = self.validity.max_residual_mm
-        # The quadric uses up the spots' only spare degree of freedom: its check is the plane residual.
-        if (plane_rms if self.method == "quadric" else model_rms) > limit:
-            what, value = ("curved-model", model_rms) if self.method == "radius" else ("plane", plane_rms)
+        # Only the known-radius model leaves a spare degree of freedom to check against; the quadric
+        # uses it up and the MLS weights only shift it, so those are checked by the plane residual.
+        what, value = ("curved-model", model_rms) if self.method == "radius" else ("plane", plane_rms)
+        if value > limit:
             return self._result(
                 False,
                 f"{what} residual {value * 1000:.1f} um > {limit * 1000:g} um: "
