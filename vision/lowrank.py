@@ -36,8 +36,8 @@ class LowRankResult:
     iterations: int
     converged: bool
     step_px: float  # size of the last update (image pixels equivalent)
-    rank_residual: float  # ||E||_F / ||D||_F at the solution (noise, occlusion, model error)
-    sparse_fraction: float  # share of samples the sparse term E took (occlusion, clutter)
+    rank_residual: float  # RMS of the inlier residual, in units of the ring contrast (noise level)
+    sparse_fraction: float  # share of samples with errors > 1/4 of the contrast (occlusion, clutter)
     valid_fraction: float  # share of samples that fell inside the image
 
 
@@ -79,7 +79,9 @@ class Unfolding:
 
         Uneven light multiplies and offsets the rows differently, which adds rank the nuclear norm
         would try to remove by moving the pose (a bias); normalizing locally, as an edge detector
-        does, leaves the rows of the true pose identical (rank one)."""
+        does, leaves the rows of the true pose identical (rank one). A segment without the ring's
+        contrast (occluded, off the plate) carries no edge: it is replaced by the band's median
+        profile and given no weight (zero Jacobian)."""
         D = D.copy()
         J = None if J is None else J.copy()
         for k in np.unique(self.band):
@@ -87,10 +89,19 @@ class Unfolding:
             lo = D[:, cols[:2]].mean(axis=1, keepdims=True)
             hi = D[:, cols[-2:]].mean(axis=1, keepdims=True)
             span = hi - lo
-            span = np.where(np.abs(span) < 1.0, np.copysign(1.0, span), span)
+            typical = np.median(span)
+            bad = (span / typical < 0.5).ravel()
+            span[bad] = typical
             D[:, cols] = (D[:, cols] - lo) / span
+            # A foreign edge (occluder, clutter) in the segment: not a monotone 0 -> 1 step.
+            seg = D[:, cols]
+            bad |= (np.min(np.diff(seg, axis=1), axis=1) < -0.3) | (np.min(seg, axis=1) < -0.3)
+            bad |= np.max(seg, axis=1) > 1.3
+            if bad.any() and not bad.all():
+                D[np.ix_(bad, cols)] = np.median(D[np.ix_(~bad, cols)], axis=0)
             if J is not None:
                 J[:, cols] /= span[..., None]
+                J[np.ix_(bad, cols)] = 0.0
         return D, J
 
     def pixels(self, plane: PlanePose, cam: Camera) -> np.ndarray:
@@ -141,74 +152,126 @@ def inexact_alm(D: np.ndarray, J: np.ndarray, lam: float, max_iter: int = 60, to
     return A, E, dp
 
 
-def refine(
-    img: np.ndarray,
-    plane: PlanePose,
-    target: RingTarget,
-    cam: Camera,
-    n_angles: int = 360,
-    max_outer: int = 8,
-    tol_px: float = 2e-3,
-    inner_iter: int = 60,
-) -> LowRankResult:
-    """Iterate linearized TILT from `plane` (e.g. the ellipse estimate or the previous frame)."""
+def _unfold(img, plane: PlanePose, target: RingTarget, cam: Camera, n_angles: int):
+    """Unfolded, photometrically normalized matrix D (angles x radii), its Jacobian J (..., 4) in
+    the pose parameters of `perturbed`, and the share of samples inside the image."""
     eps = np.array([1e-5, 1e-5, 1e-3, 1e-3])
-    # A warm start (tracking) may have a stale depth: put the edges back inside their bands first.
+    grid = Unfolding(target, cam.fx / plane.X0[2], n_angles)
+    uv = grid.pixels(plane, cam)
+    D = _sample(img, uv)
+    valid = np.isfinite(D)
+    if valid.mean() < 0.5:
+        raise ValueError("refinement could not sample the target (off the image)")
+    # Image gradient at the samples (central differences), chained with d(uv)/dp.
+    dx, dy = np.array([1.0, 0.0]), np.array([0.0, 1.0])
+    gx = 0.5 * (_sample(img, uv + dx) - _sample(img, uv - dx))
+    gy = 0.5 * (_sample(img, uv + dy) - _sample(img, uv - dy))
+    J = np.empty((*D.shape, 4))
+    for i in range(4):
+        dp = np.zeros(4)
+        dp[i] = eps[i]
+        duv = (grid.pixels(perturbed(plane, dp, cam), cam) - uv) / eps[i]
+        J[..., i] = gx * duv[..., 0] + gy * duv[..., 1]
+    # Samples off the image: fill with the column mean, leave them to the sparse term.
+    colmean = np.nanmean(np.where(valid, D, np.nan), axis=0)
+    D = np.where(valid, D, colmean[None, :])
+    J = np.where(valid[..., None], np.nan_to_num(J), 0.0)
+    D, J = grid.normalize(D, J)
+    return D, J, float(valid.mean())
+
+
+def _param_scale(target: RingTarget, cam: Camera, plane: PlanePose) -> np.ndarray:
+    """Tilt (rad) moves the outer ring by about its radius in px per rad; the centre is in px."""
+    return np.array([cam.fx / plane.X0[2] * target.edges[-1]] * 2 + [1.0, 1.0])
+
+
+def _restore_depth(img, plane: PlanePose, target: RingTarget, cam: Camera, n_angles: int) -> PlanePose:
+    """A warm start may have a stale depth: put the edges back inside their sampling bands."""
     for _ in range(3):
         z = plane.X0[2]
         plane = _depth_from_profile(img, plane, target, cam, n_angles)
         if abs(plane.X0[2] / z - 1.0) < 1e-3:
             break
+    return plane
+
+
+def refine(
+    img: np.ndarray,
+    plane: PlanePose,
+    target: RingTarget,
+    cam: Camera,
+    n_angles: int = 256,
+    max_outer: int = 8,
+    tol_px: float = 2e-3,
+    inner_iter: int = 20,
+) -> LowRankResult:
+    """Iterate linearized TILT from `plane` (the ellipse estimate, or any guess in its basin)."""
+    plane = _restore_depth(img, plane, target, cam, n_angles)
     step = np.inf
     it = 0
-    A = E = D = None
     while it < max_outer:
         it += 1
-        px_per_mm = cam.fx / plane.X0[2]
-        grid = Unfolding(target, px_per_mm, n_angles)
-        uv = grid.pixels(plane, cam)
-        D = _sample(img, uv)
-        valid = np.isfinite(D)
-        if valid.mean() < 0.5:
-            break
-        # Image gradient at the samples (central differences), chained with d(uv)/dp.
-        dx, dy = np.array([1.0, 0.0]), np.array([0.0, 1.0])
-        gx = 0.5 * (_sample(img, uv + dx) - _sample(img, uv - dx))
-        gy = 0.5 * (_sample(img, uv + dy) - _sample(img, uv - dy))
-        J = np.empty((*D.shape, 4))
-        for i in range(4):
-            dp = np.zeros(4)
-            dp[i] = eps[i]
-            duv = (grid.pixels(perturbed(plane, dp, cam), cam) - uv) / eps[i]
-            J[..., i] = gx * duv[..., 0] + gy * duv[..., 1]
-        # Samples off the image: fill with the column mean, leave them to the sparse term.
-        colmean = np.nanmean(np.where(valid, D, np.nan), axis=0)
-        D = np.where(valid, D, colmean[None, :])
-        J = np.where(valid[..., None], np.nan_to_num(J), 0.0)
-        D, J = grid.normalize(D, J)
+        D, J, inside = _unfold(img, plane, target, cam, n_angles)
         # TILT's normalization (D / ||D||_F, and its Jacobian) so shrinking contrast is no solution.
         nD = np.linalg.norm(D)
         Dn = D / nD
         Jf = J.reshape(-1, 4) / nD
         Jf = Jf - np.outer(Dn.ravel(), Dn.ravel() @ Jf)
-        # Parameter scaling: tilt in rad is ~ r px per rad, centre in px.
-        scale = np.array([px_per_mm * target.edges[-1]] * 2 + [1.0, 1.0])
+        scale = _param_scale(target, cam, plane)
         lam = 1.0 / np.sqrt(max(D.shape))
-        A, E, dq = inexact_alm(Dn, Jf / scale, lam, max_iter=inner_iter)
-        dp = dq / scale
-        plane = perturbed(plane, dp, cam)
+        _, E, dq = inexact_alm(Dn, Jf / scale, lam, max_iter=inner_iter)
+        plane = perturbed(plane, dq / scale, cam)
         step = float(np.max(np.abs(dq)))
         if step < tol_px:
             break
-    if D is None or A is None:
-        raise ValueError("refinement could not sample the target (off the image)")
     plane = _depth_from_profile(img, plane, target, cam, n_angles)
-    # Linearized residual at the updated pose: D + J dtau - A = E.
-    resid = float(np.linalg.norm(E) / np.linalg.norm(Dn))
-    # Occluded or cluttered samples: errors of a good part of the ring contrast.
-    contrast = float(np.ptp(A.mean(axis=0)))
-    sparse = float(np.mean(np.abs(E) > 0.25 * contrast))
-    return LowRankResult(plane, it, step < tol_px, step, resid, sparse, float(valid.mean()))
+    # Linearized residual at the updated pose (D + J dtau - A = E) in units of the ring contrast:
+    # occluded or cluttered samples (errors above a quarter of it) are counted, the rest is noise.
+    Ec = np.abs(E * nD)
+    outlier = Ec > 0.25
+    sparse = float(np.mean(outlier))
+    resid = float(np.sqrt(np.mean(Ec[~outlier] ** 2))) if not outlier.all() else 1.0
+    return LowRankResult(plane, it, step < tol_px, step, resid, sparse, inside)
+
+
+def track(
+    img: np.ndarray, plane: PlanePose, target: RingTarget, cam: Camera, n_angles: int = 128, iters: int = 2
+) -> LowRankResult:
+    """Tracking from the previous frame's pose: fast grey-level matching of every unfolded row
+    against their common radial profile (Gauss-Newton on the rank-one residual, the smooth
+    counterpart of the TILT objective), a few milliseconds per frame."""
+    plane = _restore_depth(img, plane, target, cam, n_angles)
+    step = np.inf
+    resid = 0.0
+    sparse = 0.0
+    inside = 1.0
+    for _ in range(iters):
+        D, J, inside = _unfold(img, plane, target, cam, n_angles)
+        grid_band = Unfolding(target, cam.fx / plane.X0[2], n_angles).band
+        bands = list(np.unique(grid_band))
+        band_index = np.searchsorted(bands, grid_band)
+        # The common profile: the column median (robust to occluded rows), as a unit vector.
+        v = np.median(D, axis=0)
+        v /= np.linalg.norm(v)
+        P = np.eye(D.shape[1]) - np.outer(v, v)
+        r = (D @ P).ravel()
+        Jp = np.einsum("jik,il->jlk", J, P).reshape(-1, 4) / _param_scale(target, cam, plane)
+        # Segments (one row, one band) that do not match the profile are dropped whole: an
+        # occluder's edge tangent to a ring looks like a displaced ring edge, not like noise.
+        seg_rms = np.sqrt(
+            np.stack([np.mean(r.reshape(D.shape)[:, grid_band == k] ** 2, axis=1) for k in bands], axis=1)
+        )
+        keep_seg = seg_rms < 3.0 * np.median(seg_rms) + 1e-3
+        w = keep_seg[:, band_index].ravel().astype(float)
+        dq = np.linalg.lstsq(Jp * w[:, None], -r * w, rcond=None)[0]
+        after = np.abs(r + Jp @ dq)
+        outlier = after > 0.25
+        sparse = float(np.mean(outlier))
+        resid = float(np.sqrt(np.mean(after[~outlier] ** 2))) if not outlier.all() else 1.0
+        plane = perturbed(plane, dq / _param_scale(target, cam, plane), cam)
+        step = float(np.max(np.abs(dq)))
+    plane = _depth_from_profile(img, plane, target, cam, n_angles)
+    return LowRankResult(plane, iters, step < 0.05, step, resid, sparse, inside)
 
 
 def _depth_from_profile(img, plane: PlanePose, target: RingTarget, cam: Camera, n_angles: int) -> PlanePose:

@@ -18,13 +18,14 @@ from gateway.config import CellConfig
 
 from .camera import Camera, PlanePose, plane_to_pose_B
 from .ellipse import TargetNotFound, estimate
-from .lowrank import refine
+from .lowrank import refine, track
 from .target import RingTarget
 
 # Acceptance thresholds (why: beyond these the image is not the target we know).
 MIN_VISIBLE = 0.7  # share of the ring-edge profiles that must be found (occlusion)
 MAX_EDGE_RMS_PX = 0.3  # RMS distance of edge points to their conics
-MAX_RANK_RESIDUAL = 0.05  # ||D - A|| / ||D|| of the unfolded matrix
+MAX_RANK_RESIDUAL = 0.1  # RMS inlier residual of the unfolded target, in units of its contrast
+MAX_SPARSE = 0.3  # share of unfolded samples that may be outliers (occlusion, clutter)
 MAX_REFINE_JUMP_PX = 3.0  # refinement moving the centre further than this from stage 1: rejected
 MAX_REFINE_JUMP_DEG = 1.0
 
@@ -151,8 +152,9 @@ class PoseMeter:
         if (
             not lr.converged
             or lr.rank_residual > MAX_RANK_RESIDUAL
+            or lr.sparse_fraction > MAX_SPARSE
             or jump_px > MAX_REFINE_JUMP_PX
-            or (jump_deg > MAX_REFINE_JUMP_DEG)
+            or jump_deg > MAX_REFINE_JUMP_DEG
         ):
             stage1.reason = (
                 f"low-rank refinement rejected (converged={lr.converged}, residual {lr.rank_residual:.3f}, "
@@ -172,20 +174,16 @@ class PoseMeter:
         if why:
             return invalid(why)
         try:
-            lr = refine(
-                img,
-                self.last,
-                self.target,
-                self.camera,
-                n_angles=self.track_angles,
-                max_outer=1,
-                inner_iter=12,
-                tol_px=0.01,
-            )
+            lr = track(img, self.last, self.target, self.camera, n_angles=self.track_angles)
         except ValueError:
             lr = None
         dt = 1e3 * (time.perf_counter() - t0)
-        if lr is None or lr.rank_residual > MAX_RANK_RESIDUAL or not self._plate_inside(lr.plane):
+        if (
+            lr is None
+            or lr.rank_residual > MAX_RANK_RESIDUAL
+            or lr.sparse_fraction > MAX_SPARSE
+            or not self._plate_inside(lr.plane)
+        ):
             result = self.measure(img)
             result.details["track_lost"] = True
             return result
