@@ -61,12 +61,16 @@ def differences(
     """
     q = np.asarray(q, dtype=float)
     head = np.repeat(q[:1], 3, axis=0) if before is None else np.asarray(before, dtype=float)[-3:]
-    tail = np.repeat(q[-1:], 3 if held else 0, axis=0)
-    padded = np.concatenate([head, q, tail])
-    v = np.diff(padded, axis=0) / dt
-    a = np.diff(v, axis=0) / dt
-    j = np.diff(a, axis=0) / dt
-    return v, a, j
+    extra = 3 if held else 0
+    # work on (5, N) rows: differencing along contiguous memory is several times faster
+    padded = np.empty((q.shape[1], len(head) + len(q) + extra))
+    padded[:, : len(head)] = head.T
+    padded[:, len(head) : len(head) + len(q)] = q.T
+    padded[:, len(head) + len(q) :] = q[-1:].T
+    v = np.diff(padded, axis=1) / dt
+    a = np.diff(v, axis=1) / dt
+    j = np.diff(a, axis=1) / dt
+    return v.T, a.T, j.T
 
 
 def peak_ratios(q: np.ndarray, dt: float, limits: Limits, before: np.ndarray | None = None) -> np.ndarray:

@@ -163,9 +163,9 @@ def apply_transform(T: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.nda
     platform's y axis at the new pitch and yaw to R e, about R d.
     """
     T = np.asarray(T, dtype=float)
-    pose = np.asarray(pose, dtype=float)
+    cols = np.ascontiguousarray(np.asarray(pose, dtype=float).T)  # (5, N): contiguous components
     R = T[:3, :3]
-    th, ps = np.radians(pose[:, 3]), np.radians(pose[:, 4])
+    th, ps = np.radians(cols[3]), np.radians(cols[4])
     ct, st, cp, sp = np.cos(th), np.sin(th), np.cos(ps), np.sin(ps)
     d = _rotate(R, ct * cp, sp, -st * cp)
     e = _rotate(R, -ct * sp, cp, st * sp)
@@ -176,11 +176,12 @@ def apply_transform(T: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.nda
     cross_dot_d = (y[1] * e[2] - y[2] * e[1]) * d[0] + (y[2] * e[0] - y[0] * e[2]) * d[1]
     cross_dot_d += (y[0] * e[1] - y[1] * e[0]) * d[2]
     roll = np.arctan2(cross_dot_d, y[0] * e[0] + y[1] * e[1] + y[2] * e[2])
-    moved = np.empty_like(pose)
-    moved[:, :3] = pose[:, :3] @ R.T + T[:3, 3]
-    moved[:, 3] = np.degrees(pitch)
-    moved[:, 4] = np.degrees(yaw)
-    return moved, np.degrees(roll)
+    moved = np.empty_like(cols)
+    moved[:3] = _rotate(R, cols[0], cols[1], cols[2])
+    moved[:3] += T[:3, 3:]
+    moved[3] = np.degrees(pitch)
+    moved[4] = np.degrees(yaw)
+    return moved.T, np.degrees(roll)  # (N, 5) in column-major memory (fast column access for IK)
 
 
 def _rotate(R: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, ...]:

@@ -54,6 +54,12 @@ class Plan:
         for name in ("t", "pose", "q", "counts", "qd", "progress", "path", "correction"):
             getattr(self, name).setflags(write=False)
 
+    def __repr__(self) -> str:
+        return (
+            f"Plan({len(self)} targets, dt={self.dt:g} s, duration={self.duration:.3f} s, "
+            f"settled_index={self.settled_index}, corridor_mm={self.corridor_mm:.4g})"
+        )
+
     def __len__(self) -> int:
         return len(self.t)
 
