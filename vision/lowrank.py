@@ -57,6 +57,10 @@ def perturbed(plane: PlanePose, p: np.ndarray, cam: Camera) -> PlanePose:
     return PlanePose(X0, R @ plane.n, R @ plane.e1, R @ plane.e2)
 
 
+# Edge band half-width (px): a blurred edge (sigma <= 1.5 px) fits; wider flats add only noise.
+BAND_HALF_WIDTH_PX = 3.5
+
+
 class Unfolding:
     """The polar sampling grid: bands of radii around each ring edge, at n_angles angles."""
 
@@ -65,7 +69,7 @@ class Unfolding:
         gaps = np.diff(np.concatenate([[0.0], edges, [target.plate_mm]]))
         cols, band = [], []
         for k, r in enumerate(edges):
-            w_px = float(np.clip(0.45 * px_per_mm * min(gaps[k], gaps[k + 1]), 1.5, 3.5))
+            w_px = float(np.clip(0.45 * px_per_mm * min(gaps[k], gaps[k + 1]), 1.5, BAND_HALF_WIDTH_PX))
             off = np.arange(-w_px, w_px + 1e-9, step_px) / px_per_mm
             cols.append(r + off)
             band.append(np.full(off.size, k))
@@ -177,7 +181,7 @@ def _unfold(img, plane: PlanePose, target: RingTarget, cam: Camera, n_angles: in
     D = np.where(valid, D, colmean[None, :])
     J = np.where(valid[..., None], np.nan_to_num(J), 0.0)
     D, J = grid.normalize(D, J)
-    return D, J, float(valid.mean())
+    return D, J, float(valid.mean()), grid
 
 
 def _param_scale(target: RingTarget, cam: Camera, plane: PlanePose) -> np.ndarray:
@@ -203,7 +207,7 @@ def refine(
     n_angles: int = 256,
     max_outer: int = 8,
     tol_px: float = 2e-3,
-    inner_iter: int = 20,
+    inner_iter: int = 12,
 ) -> LowRankResult:
     """Iterate linearized TILT from `plane` (the ellipse estimate, or any guess in its basin)."""
     plane = _restore_depth(img, plane, target, cam, n_angles)
@@ -211,7 +215,7 @@ def refine(
     it = 0
     while it < max_outer:
         it += 1
-        D, J, inside = _unfold(img, plane, target, cam, n_angles)
+        D, J, inside, _ = _unfold(img, plane, target, cam, n_angles)
         # TILT's normalization (D / ||D||_F, and its Jacobian) so shrinking contrast is no solution.
         nD = np.linalg.norm(D)
         Dn = D / nD
@@ -240,26 +244,26 @@ def track(
     """Tracking from the previous frame's pose: fast grey-level matching of every unfolded row
     against their common radial profile (Gauss-Newton on the rank-one residual, the smooth
     counterpart of the TILT objective), a few milliseconds per frame."""
-    plane = _restore_depth(img, plane, target, cam, n_angles)
     step = np.inf
     resid = 0.0
     sparse = 0.0
     inside = 1.0
     for _ in range(iters):
-        D, J, inside = _unfold(img, plane, target, cam, n_angles)
-        grid_band = Unfolding(target, cam.fx / plane.X0[2], n_angles).band
-        bands = list(np.unique(grid_band))
-        band_index = np.searchsorted(bands, grid_band)
+        D, J, inside, grid = _unfold(img, plane, target, cam, n_angles)
+        f = _depth_factor(grid, D, cam.fx / plane.X0[2], target)
+        bands = list(np.unique(grid.band))
+        band_index = np.searchsorted(bands, grid.band)
         # The common profile: the column median (robust to occluded rows), as a unit vector.
         v = np.median(D, axis=0)
         v /= np.linalg.norm(v)
-        P = np.eye(D.shape[1]) - np.outer(v, v)
-        r = (D @ P).ravel()
-        Jp = np.einsum("jik,il->jlk", J, P).reshape(-1, 4) / _param_scale(target, cam, plane)
+        # Project out the profile: r = D (I - v v^T), and the same for J (cheaper than forming P).
+        r = (D - np.outer(D @ v, v)).ravel()
+        Jv = np.tensordot(J, v, axes=([1], [0]))  # (angles, 4)
+        Jp = (J - Jv[:, None, :] * v[None, :, None]).reshape(-1, 4) / _param_scale(target, cam, plane)
         # Segments (one row, one band) that do not match the profile are dropped whole: an
         # occluder's edge tangent to a ring looks like a displaced ring edge, not like noise.
         seg_rms = np.sqrt(
-            np.stack([np.mean(r.reshape(D.shape)[:, grid_band == k] ** 2, axis=1) for k in bands], axis=1)
+            np.stack([np.mean(r.reshape(D.shape)[:, grid.band == k] ** 2, axis=1) for k in bands], axis=1)
         )
         keep_seg = seg_rms < 3.0 * np.median(seg_rms) + 1e-3
         w = keep_seg[:, band_index].ravel().astype(float)
@@ -268,41 +272,46 @@ def track(
         outlier = after > 0.25
         sparse = float(np.mean(outlier))
         resid = float(np.sqrt(np.mean(after[~outlier] ** 2))) if not outlier.all() else 1.0
-        plane = perturbed(plane, dq / _param_scale(target, cam, plane), cam)
+        plane = _scaled(perturbed(plane, dq / _param_scale(target, cam, plane), cam), f)
         step = float(np.max(np.abs(dq)))
-    plane = _depth_from_profile(img, plane, target, cam, n_angles)
     return LowRankResult(plane, iters, step < 0.05, step, resid, sparse, inside)
 
 
 def _depth_from_profile(img, plane: PlanePose, target: RingTarget, cam: Camera, n_angles: int) -> PlanePose:
-    """Rescale the depth so the edges of the mean unfolded profile sit at the known ring radii.
+    """Rescale the depth so the edges of the unfolded profile sit at the known ring radii."""
+    grid = Unfolding(target, cam.fx / plane.X0[2], n_angles, step_px=0.5)
+    D = _sample(img, grid.pixels(plane, cam))
+    valid = np.isfinite(D)
+    if valid.mean() < 0.5:
+        return plane
+    D = np.where(valid, D, np.nanmedian(D, axis=0)[None, :])
+    return _scaled(plane, _depth_factor(grid, grid.normalize(D)[0], cam.fx / plane.X0[2], target))
+
+
+def _scaled(plane: PlanePose, f: float) -> PlanePose:
+    return PlanePose(plane.X0 * f, plane.n, plane.e1, plane.e2)
+
+
+def _depth_factor(grid: Unfolding, D: np.ndarray, px_per_mm: float, target: RingTarget) -> float:
+    """Depth correction factor from a normalized unfolding: true over sampled edge radii.
 
     Blur moves the half-level contour of a curved edge toward its centre of curvature by about
     sigma^2 / (2 rho) (px): the image of each ring looks smaller, the target further away. sigma^2
     is measured from the width of the edge profiles themselves and the shift is added back.
     """
-    px_per_mm = cam.fx / plane.X0[2]
-    grid = Unfolding(target, px_per_mm, n_angles, step_px=0.5)
-    D = _sample(img, grid.pixels(plane, cam))
-    prof = np.nanmedian(D, axis=0)
+    prof = np.median(D, axis=0)
     found = []
     for k, r in enumerate(target.edges):
         sel = grid.band == k
-        rho, p = grid.rho[sel], prof[sel]
-        lo, hi = p[:3].mean(), p[-3:].mean()
-        if not np.isfinite(lo + hi) or abs(hi - lo) < 25:
-            continue
-        frac = (p - lo) / (hi - lo)
+        rho, frac = grid.rho[sel], prof[sel]
         d = rho[1] - rho[0]
+        # Area method on the 0 -> 1 profile: it integrates to (rho_end - edge).
         edge = rho[-1] + 0.5 * d - np.sum(frac) * d
         slope = np.clip(np.gradient(frac, rho), 0.0, None)
         var_px = np.sum(slope * (rho - edge) ** 2) / max(np.sum(slope), 1e-12) * px_per_mm**2
         found.append((r, edge, var_px))
-    if not found:
-        return plane
     r, edge, var_px = map(np.array, zip(*found))
     # Interpolating the samples widens the measured profile by about 1/6 px^2 (bilinear).
     sigma2 = max(float(np.median(var_px)) - 1.0 / 6.0, 0.0)
     edge = edge + sigma2 / (2.0 * edge * px_per_mm**2)
-    f = float(np.average(r / edge, weights=r**2))
-    return PlanePose(plane.X0 * f, plane.n, plane.e1, plane.e2)
+    return float(np.average(r / edge, weights=r**2))

@@ -64,7 +64,7 @@ def invalid(reason: str, **timing: float) -> PoseResult:
 class PoseMeter:
     """Measures the target pose in images of one camera; keeps the last pose for tracking."""
 
-    def __init__(self, camera: Camera, target: RingTarget, n_angles: int = 256, track_angles: int = 128):
+    def __init__(self, camera: Camera, target: RingTarget, n_angles: int = 512, track_angles: int = 128):
         self.camera = camera
         self.target = target
         self.n_angles = n_angles
@@ -88,8 +88,8 @@ class PoseMeter:
             **extra,
         )
 
-    def check_image(self, img: Any) -> str | None:
-        """Why the image cannot be measured, or None."""
+    def check_image(self, img: Any, contrast: bool = True) -> str | None:
+        """Why the image cannot be measured, or None (`contrast`: also scan it for emptiness)."""
         cam = self.camera
         if not isinstance(img, np.ndarray) or img.ndim != 2:
             shape = getattr(img, "shape", None)
@@ -98,7 +98,7 @@ class PoseMeter:
             return f"image is {img.shape[1]}x{img.shape[0]} px, the camera is {cam.width}x{cam.height}"
         if img.dtype != np.uint8:
             return f"image must be 8-bit, got {img.dtype}"
-        if int(img.max()) - int(img.min()) < 30:
+        if contrast and int(img.max()) - int(img.min()) < 30:
             return "image is empty (no contrast)"
         return None
 
@@ -170,7 +170,7 @@ class PoseMeter:
         if self.last is None:
             return self.measure(img)
         t0 = time.perf_counter()
-        why = self.check_image(img)
+        why = self.check_image(img, contrast=False)  # an empty frame fails the match residual
         if why:
             return invalid(why)
         try:

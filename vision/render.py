@@ -118,10 +118,12 @@ def render_frame(
     effects: Effects | None = None,
     camera: Camera | None = None,
     target: RingTarget | None = None,
+    quantize: bool = True,
 ) -> np.ndarray:
     """Grayscale uint8 image (height, width) of the target at pose [x, y, z, roll, pitch, yaw] in B.
 
     `camera`/`target` override the config's (e.g. a lower-resolution camera for a thumbnail).
+    quantize=False returns the float32 irradiance before 8-bit rounding (for noise-free models).
     """
     cam = camera or Camera.from_config(cfg)
     tgt = target or RingTarget.from_config(cfg)
@@ -147,7 +149,7 @@ def render_frame(
         img = cv2.GaussianBlur(img, (0, 0), fx.blur)
     if fx.noise > 0:
         img += rng.normal(0.0, fx.noise, img.shape).astype(np.float32)
-    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8) if quantize else img
 
 
 def _paint_target(img, plane: PlanePose, tgt: RingTarget, cam: Camera, box, S: int) -> None:

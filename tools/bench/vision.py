@@ -11,7 +11,9 @@ measured and the true target axis) in degrees, RMS and worst.
 target: the brief's condition (distance <= 2 m, noise 2, blur 1) and whether 0.02 deg / 0.05 mm RMS
 are met. basin: the largest initial tilt error (deg) and centre offset (px) from which the
 refinement still converges (to within 0.1 deg and 0.05 mm) at 2 m. timing_ms: full solve and
-tracking per frame (median, p90), single-threaded BLAS (OPENBLAS/OMP threads = 1).
+tracking per frame: wall-clock median and p90, and the process CPU time (median), which is less
+disturbed by other load on a shared machine (the 1-minute load average is printed too);
+single-threaded BLAS (OPENBLAS/OMP threads = 1).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gateway.config import load_config  # noqa: E402
-from vision.camera import R_CB, axis_angle_deg, plane_to_pose_B, rotation_from_rpy  # noqa: E402
+from vision.camera import R_CB, Camera, axis_angle_deg, plane_to_pose_B, rotation_from_rpy  # noqa: E402
 from vision.lowrank import perturbed, refine  # noqa: E402
 from vision.measure import PoseMeter  # noqa: E402
 from vision.render import Effects, plane_of, render_frame  # noqa: E402
@@ -105,9 +107,9 @@ def main() -> None:
     for d, off, tilt, noise, blur, group in frames:
         pose = random_pose(cam.distance_mm, d, off, tilt, rng)
         img = render_frame(cfg, pose, rng, Effects(noise=noise, blur=blur))
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         r = meter.measure(img)
-        t_full.append(1e3 * (time.perf_counter() - t0))
+        t_full.append((1e3 * (time.perf_counter() - t0), 1e3 * (time.process_time() - c0)))
         est = meter.measure(img, refine_stage=False)
         if not (r.valid and est.valid):
             invalid += 1
@@ -154,6 +156,7 @@ def main() -> None:
         },
         "basin": basin(cfg, meter, rng),
     }
+    result["cramer_rao"] = cramer_rao(cfg, meter)
     result["timing_ms"] = timing(cfg, meter, rng, t_full)
     print(json.dumps(result))
 
@@ -197,6 +200,35 @@ def basin(cfg, meter: PoseMeter, rng) -> dict:
     }
 
 
+def cramer_rao(cfg, meter: PoseMeter, sigma: float = 2.0, blur: float = 1.0) -> dict:
+    """Noise floor: the Cramer-Rao bound of any unbiased estimator using every pixel, from the
+    Fisher information J^T J / sigma^2 of the noise-free image in (x, y, z, pitch, yaw). Rendered
+    in a crop around the target (same pixels, shifted principal point) to keep it quick."""
+    cam = meter.camera
+    out = {}
+    for d in (1000.0, 2000.0, 3500.0):
+        for tilt in (0.0, 5.0):
+            pose = np.array([cam.distance_mm - d, 0.0, 0.0, 0.0, tilt, 0.0])
+            half = int(1.3 * meter.target.plate_mm * cam.fx / d) + 12
+            crop = Camera(cam.fx, cam.fy, half + 0.5, half + 0.5, 2 * half + 2, 2 * half + 2, cam.distance_mm)
+            cols = []
+            for i, eps in ((0, 0.5), (1, 0.2), (2, 0.2), (4, 0.2), (5, 0.2)):
+                img = []
+                for sgn in (1, -1):
+                    p = pose.copy()
+                    p[i] += sgn * eps
+                    img.append(render_frame(cfg, p, None, Effects(noise=0, blur=blur), crop, quantize=False))
+                cols.append(((img[0] - img[1]) / (2 * eps)).ravel().astype(np.float64))
+            J = np.array(cols).T
+            sd = np.sqrt(np.diag(np.linalg.inv(J.T @ J / sigma**2)))
+            out[f"{int(d)}mm_tilt{int(tilt)}deg"] = {
+                "lateral_mm": round(float(np.hypot(sd[1], sd[2])), 5),
+                "depth_mm": round(float(sd[0]), 4),
+                "tilt_deg": round(float(np.hypot(sd[3], sd[4])), 4),
+            }
+    return {"noise_sigma": sigma, "blur_px": blur, "one_sigma": out}
+
+
 def timing(cfg, meter: PoseMeter, rng, t_full: list[float]) -> dict:
     """Full solve over the grid frames; tracking along a 5 mm/frame approach at 2 m."""
     pose = np.array(random_pose(meter.camera.distance_mm, 2000.0, 5.0, 1.0, rng))
@@ -207,18 +239,24 @@ def timing(cfg, meter: PoseMeter, rng, t_full: list[float]) -> dict:
     meter.measure(imgs[0][1])
     t_track, errs = [], []
     for p, img in imgs[1:]:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         r = meter.track(img)
-        t_track.append(1e3 * (time.perf_counter() - t0))
+        t_track.append((1e3 * (time.perf_counter() - t0), 1e3 * (time.process_time() - c0)))
         if r.valid:
             errs.append(score(r.plane, p, meter.camera))
 
     def stats(v):
-        return {"median": round(float(np.median(v)), 2), "p90": round(float(np.percentile(v, 90)), 2)}
+        wall, cpu = np.array(v).T
+        return {
+            "median": round(float(np.median(wall)), 2),
+            "p90": round(float(np.percentile(wall, 90)), 2),
+            "cpu_median": round(float(np.median(cpu)), 2),
+        }
 
     return {
         "full_solve": stats(t_full),
         "track": stats(t_track),
+        "load_average_1min": round(os.getloadavg()[0], 2),
         "track_accuracy": summary(errs),
         "target_full_solve_ms": 100,
         "target_track_ms": 10,
