@@ -31,14 +31,15 @@ class Effects:
     """Sensor and scene effects. noise: sigma, grey levels; blur: Gaussian sigma, px; gradient:
     relative illumination change from the image centre to its edge; occlusion: fraction of the plate
     covered by an occluder (a straight-edged object entering from a random side); clutter: number of
-    random background shapes."""
+    random background shapes; supersample: rays per pixel side on edge pixels (16: the coverage error
+    of 8 x 8 rays still biased the far-range tilt by ~0.05 deg at 3 m)."""
 
     noise: float = 2.0
     blur: float = 1.0
     gradient: float = 0.0
     occlusion: float = 0.0
     clutter: int = 0
-    supersample: int = 8
+    supersample: int = 16
 
 
 def plane_of(pose_B: Sequence[float], cam: Camera) -> PlanePose:
