@@ -55,7 +55,7 @@ _ABORT_PDO_LENGTH = 0x06040042  # number and length of mapped objects exceed the
 _ABORT_INCOMPATIBLE = 0x06040043  # general parameter incompatibility
 
 # Objects the drive computes on read (the LocalNode's store holds everything else).
-_LIVE = {0x6041, 0x6061, 0x6062, 0x6064, 0x606C, 0x60F4, 0x603F, 0x1001, 0x1003}
+_LIVE = {0x6041, 0x6061, 0x6062, 0x6064, 0x606C, 0x60F4, 0x603F, 0x1001, 0x1003, 0x2000}
 
 
 @dataclass
@@ -298,6 +298,10 @@ class SimDrive:
             return self.error_code
         if index == 0x1001:
             return self.error_register
+        if index == 0x2000:
+            return (4, int(self.silenced), round(self.tpdo_delay_s * 1000), self.tpdo_drop, self.error_code)[
+                subindex
+            ]
         if subindex == 0:  # 0x1003
             return len(self.errors)
         return self.errors[subindex - 1] if subindex <= len(self.errors) else 0
@@ -419,7 +423,8 @@ class SimDrive:
                 self._pending.clear()
             if self.node.nmt._state == NMT_OPERATIONAL and not self.silenced:
                 self._send_tpdos()
-            self._advance(self._period(), now)
+            # The motor moves in real time: integrate the time since the last tick (bounded).
+            self._advance(min(now - self.last_tick, 3 * self._period()), now)
 
     def _period(self) -> float:
         us = self._p[(0x1006, 0)]
@@ -472,8 +477,8 @@ class SimDrive:
             if hb & 0xFFFF and self.master_seen and (now - self.master_seen) * 1000 > hb & 0xFFFF:
                 self.master_seen = 0.0
                 self._fault(ERR_HEARTBEAT)
-            if now - self.last_tick > 1.5 * period:
-                self._advance(period, now)  # no SYNC: the drive's own clock keeps the loop running
+            if now - self.last_tick > 1.5 * period:  # no SYNC: the drive's own clock runs the loop
+                self._advance(min(now - self.last_tick, 3 * period), now)
 
     def _on_master_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
         self.master_seen = time.monotonic()
@@ -484,7 +489,7 @@ class SimDrive:
         sm, motor = self.sm, self.motor
         if sm.enabled:
             if self.mode == MODE_CSP:
-                self._latch_csp_target(dt)
+                self._latch_csp_target(self._period())  # targets come once per SYNC period
             else:
                 halt = bool(self.controlword & CW_HALT)
                 vel = min(self._p[(0x6081, 0)], self._p[(0x607F, 0)])

@@ -17,6 +17,7 @@ Fixtures for vcan tests (reusable by every tests/integration/test_*_vcan.py):
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 import pytest
@@ -100,6 +101,9 @@ def start_drives(tmp_path):
     yield start
     for proc in procs:
         proc.stop()
+        errors = proc.log.read_text().strip()
+        if errors:
+            print(f"cellgate drives stderr:\n{errors[-4000:]}")
 
 
 @pytest.fixture
@@ -109,6 +113,7 @@ def drives_process(start_drives):
 
 @pytest.fixture
 def master(vcan_config):
+    import can
     import canopen
     from canopen.profiles.p402 import BaseNode402
 
@@ -120,10 +125,17 @@ def master(vcan_config):
     net.axes = {}
     for name, axis in vcan_config.axes.items():
         node = BaseNode402(axis.node_id, eds)
+        # Inside UML one virtual CPU serves the drives, the master and candump: timer hiccups of
+        # 100-200 ms occur, so the library's sub-second state-machine timeouts are relaxed.
+        node.TIMEOUT_CHECK_TPDO = 1.0
+        node.TIMEOUT_SWITCH_STATE_SINGLE = 2.0
+        node.TIMEOUT_SWITCH_STATE_FINAL = 4.0
+        node.TIMEOUT_RESET_FAULT = 1.0
+        node.sdo.RESPONSE_TIMEOUT = 2.0
         net.add_node(node)
         net.axes[name] = node
     yield net
-    net.sync.stop()
-    for node in net.axes.values():
-        node.rpdo.stop()
+    for stop in [net.sync.stop, *(node.rpdo.stop for node in net.axes.values())]:
+        with contextlib.suppress(can.CanError):  # a test may have stopped it already
+            stop()
     net.disconnect()

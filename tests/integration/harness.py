@@ -114,9 +114,11 @@ class Candump:
     def start(self) -> Candump:
         self._file = self.path.open("wb")
         self.proc = subprocess.Popen(
-            ["stdbuf", "-oL", "candump", "-L", self.channel], stdout=self._file, stderr=subprocess.DEVNULL
+            ["stdbuf", "-oL", "candump", "-L", "-r", "8388608", self.channel],
+            stdout=self._file,
+            stderr=subprocess.DEVNULL,
         )
-        time.sleep(0.2)  # candump has bound its socket
+        time.sleep(0.2)  # candump has bound its socket (-r: a large receive buffer, no drops under load)
         return self
 
     def stop(self) -> None:

@@ -7,6 +7,7 @@ the project's own master; frames are checked from a candump -L capture where tim
 from __future__ import annotations
 
 import itertools
+import math
 import statistics
 import time
 
@@ -63,3 +64,254 @@ def test_bootup_heartbeat_period_and_nmt(candump, start_drives, master, vcan_con
     time.sleep(0.3)
     assert next(f.data for f in _heartbeats(candump.frames(), 1) if f.t > mark) == b"\x00"
     assert drives.stop() == 0  # clean exit on SIGTERM
+
+
+CYCLE_S = 0.008
+
+
+def _start_cyclic(master, names=None):
+    """SYNC and every selected axis's RPDO1 (controlword + target) at the 8 ms cycle, NMT operational."""
+    nodes = [master.axes[n] for n in (names or master.axes)]
+    for node in nodes:
+        node.nmt.wait_for_heartbeat(2.0)  # the master learns the NMT state (PDO setup needs it)
+        node.setup_402_state_machine()
+        node.rpdo[1]["Target position"].raw = node.sdo[0x6064].raw
+        node.rpdo[1]["Controlword"].raw = 0
+        node.rpdo[1].start(CYCLE_S)
+    master.sync.start(CYCLE_S)
+    for node in nodes:
+        node.nmt.state = "OPERATIONAL"
+    time.sleep(0.1)
+    return nodes
+
+
+def _emcys(frames, node):
+    return [
+        int.from_bytes(f.data[:2], "little") for f in frames if f.can_id == 0x80 + node and len(f.data) == 8
+    ]
+
+
+def test_basenode402_enable_quick_stop_and_fault_reset(candump, drives_process, master):
+    nodes = _start_cyclic(master)
+    for node in nodes:
+        node.state = "OPERATION ENABLED"
+        assert node.statusword & 0x6F == 0x27 and node.statusword & 0x1000  # CSP: target followed
+        node.state = "SWITCH ON DISABLED"
+        node.state = "OPERATION ENABLED"
+        node.state = "QUICK STOP ACTIVE"
+        node.check_statusword()
+        assert node.statusword & 0x6F == 0x07  # quick stop bit 5 clear
+        node.state = "SWITCH ON DISABLED"
+        node.state = "OPERATION ENABLED"
+        assert drives_process.control(f"fault {node.id} 0x5000").startswith("ok")
+        deadline = time.monotonic() + 1.0
+        while not node.is_faulted() and time.monotonic() < deadline:
+            node.check_statusword()
+        assert node.state == "FAULT" and node.sdo[0x603F].raw == 0x5000
+        node.reset_from_fault()
+        assert node.state == "OPERATION ENABLED" and node.sdo[0x603F].raw == 0
+        node.state = "SWITCH ON DISABLED"
+    for node in nodes:  # the master's EMCY consumer saw the fault, then the error reset
+        assert [e.code for e in node.emcy.log][-2:] == [0x5000, 0x0000]
+
+
+def test_csp_follows_moving_target_within_lag(drives_process, master, vcan_config):
+    node = master.axes["X"]
+    node.nmt.wait_for_heartbeat(2.0)
+    node.tpdo.read()
+    node.tpdo[2].enabled = True  # mode display, following error actual 0x60F4, error code
+    node.tpdo[2].save()
+    _start_cyclic(master, ["X"])
+    axis = vcan_config.axes["X"]
+    node.state = "OPERATION ENABLED"
+    speed = 0.25 * axis.vmax * axis.counts_per_unit  # counts/s
+    # The drive's own lag: its first-order loop (time constant lag_s) sampled every cycle trails a
+    # ramp by `expected`; inside UML the SYNC handling jitters by a few cycles on top.
+    lag_s = vcan_config.drives.following_lag_s
+    expected = speed * CYCLE_S / (1 - math.exp(-CYCLE_S / lag_s))
+    bound = min(speed * (lag_s + 6 * CYCLE_S), axis.following_error_window * axis.counts_per_unit)
+    samples, target = [], [0]
+    node.tpdo[2].add_callback(lambda pdo: samples.append((time.monotonic(), target[0], pdo[1].raw)))
+    t0 = time.monotonic()
+    while (t := time.monotonic() - t0) < 1.5:
+        target[0] = round(speed * t)
+        node.rpdo[1]["Target position"].raw = target[0]
+        time.sleep(CYCLE_S / 2)
+    lags = [fe for ts, _, fe in samples if ts - t0 > 0.6]  # after the acceleration transient
+    assert len(lags) > 30
+    assert max(lags) <= bound, f"following error {max(lags)} counts beyond {bound:.0f}"
+    assert 0.5 * expected < statistics.median(lags) < 1.5 * expected  # a real loop trails the target
+    position = node.tpdo[1]["Position actual value"].raw
+    assert 0 < target[0] - position < speed * 10 * CYCLE_S  # end to end, with the bus's cycles of delay
+    final = target[0]
+    time.sleep(0.5)
+    assert node.sdo[0x6064].raw == final  # settles on the exact count
+    assert node.sdo[0x606C].raw == 0 and node.sdo[0x60F4].raw == 0
+    node.state = "SWITCH ON DISABLED"
+
+
+def test_following_error_raises_emcy_8611_and_fault(candump, drives_process, master, vcan_config):
+    (node,) = _start_cyclic(master, ["Y"])
+    node.sdo[0x6065].raw = 200  # counts: far below the lag at this speed
+    node.state = "OPERATION ENABLED"
+    axis = vcan_config.axes["Y"]
+    speed = 0.5 * axis.vmax * axis.counts_per_unit
+    t0 = time.monotonic()
+    while not node.is_faulted() and time.monotonic() - t0 < 2.0:
+        node.rpdo[1]["Target position"].raw = round(speed * (time.monotonic() - t0))
+        time.sleep(CYCLE_S / 2)
+        node.check_statusword()
+    assert node.state == "FAULT"
+    assert node.sdo[0x603F].raw == 0x8611 and node.sdo[0x1003][1].raw == 0x8611
+    assert node.sdo[0x1001].raw & 0x01
+    assert 0x8611 in _emcys(candump.frames(), node.id)
+
+
+def test_software_limit_target_is_refused_with_fault(candump, drives_process, master):
+    (node,) = _start_cyclic(master, ["B1"])
+    start = node.sdo[0x6064].raw
+    node.sdo[0x607D][2].raw = start + 1000
+    node.state = "OPERATION ENABLED"
+    node.rpdo[1]["Target position"].raw = start + 1500
+    time.sleep(0.3)
+    node.check_statusword()
+    assert node.state == "FAULT" and node.sdo[0x603F].raw == 0x8612
+    assert 0x8612 in _emcys(candump.frames(), node.id)
+    assert abs(node.sdo[0x6064].raw - start) <= 1  # it never moved toward the refused target
+
+
+def test_target_step_beyond_axis_speed_faults(drives_process, master):
+    (node,) = _start_cyclic(master, ["C"])
+    node.state = "OPERATION ENABLED"
+    vmax = node.sdo[0x607F].raw
+    node.rpdo[1]["Target position"].raw = node.sdo[0x6064].raw + round(3 * vmax * CYCLE_S)
+    time.sleep(0.2)
+    node.check_statusword()
+    assert node.state == "FAULT" and node.sdo[0x603F].raw == 0x8400
+
+
+def test_loss_of_sync_faults_after_configured_periods(candump, drives_process, master, vcan_config):
+    (node,) = _start_cyclic(master, ["B2"])
+    node.state = "OPERATION ENABLED"
+    master.sync.stop()
+    stopped = time.monotonic()
+    time.sleep(vcan_config.drives.sync_loss_periods * CYCLE_S + 0.3)
+    assert node.sdo[0x603F].raw == 0x8700
+    assert node.sdo[0x6041].raw & 0x4F == 0x08
+    emcy = [f for f in candump.frames() if f.can_id == 0x84 and f.data[:2] == b"\x00\x87"]
+    assert emcy and emcy[0].t - stopped >= vcan_config.drives.sync_loss_periods * CYCLE_S * 0.8
+
+
+def test_profile_position_mode_reaches_target(drives_process, master):
+    node = master.axes["X"]
+    node.sdo[0x6060].raw = 1
+    assert node.sdo[0x6061].raw == 1
+    master.sync.start(CYCLE_S)  # the drives' interpolation runs on the SYNC clock
+    for cw in (0x06, 0x07, 0x0F):
+        node.sdo[0x6040].raw = cw
+    node.sdo[0x607A].raw = 40000
+    node.sdo[0x6040].raw = 0x1F  # new set-point
+    assert node.sdo[0x6041].raw & 0x1000  # set-point acknowledged
+    node.sdo[0x6040].raw = 0x0F
+    deadline = time.monotonic() + 3.0
+    while not node.sdo[0x6041].raw & 0x0400 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert node.sdo[0x6041].raw & 0x0400 and node.sdo[0x6064].raw == 40000
+
+
+def _od_variables(od):
+    for obj in od.values():
+        if isinstance(obj, canopen.objectdictionary.ODVariable):
+            yield obj
+        else:
+            yield from obj.values()
+
+
+def test_sdo_upload_and_download_of_every_object(drives_process, master):
+    node = master.axes["X"]
+    counts = {"read": 0, "written": 0, "refused": 0}
+    for var in _od_variables(node.object_dictionary):
+        raw = node.sdo.upload(var.index, var.subindex)
+        counts["read"] += 1
+        if var.data_type in canopen.objectdictionary.NUMBER_TYPES:
+            assert len(raw) * 8 == len(var), f"0x{var.index:04X}:{var.subindex} size"
+        if var.writable:
+            node.sdo.download(var.index, var.subindex, raw)
+            assert node.sdo.upload(var.index, var.subindex) == raw or var.index in (0x6041,)
+            counts["written"] += 1
+        else:
+            with pytest.raises(canopen.SdoAbortedError):
+                node.sdo.download(var.index, var.subindex, raw)
+            counts["refused"] += 1
+    assert counts["read"] == sum(1 for _ in _od_variables(node.object_dictionary))
+    for index, sub in ((0x6065, 0), (0x6066, 0), (0x607D, 1), (0x6081, 0), (0x6085, 0), (0x2000, 2)):
+        var = node.sdo[index] if sub == 0 else node.sdo[index][sub]
+        old = var.raw
+        var.raw = old + 1
+        assert var.raw == old + 1
+        var.raw = old
+    with pytest.raises(canopen.SdoAbortedError):
+        node.sdo[0x6060].raw = 3  # profile velocity is not supported (0x6502)
+
+
+def test_rpdo_remap_over_sdo_takes_effect(drives_process, master):
+    node = master.axes["B1"]
+    node.rpdo.read()
+    rpdo = node.rpdo[3]
+    rpdo.clear()
+    rpdo.add_variable(0x6081)
+    rpdo.add_variable(0x6065)
+    rpdo.cob_id = 0x400 + node.id
+    rpdo.trans_type = 255
+    rpdo.enabled = True
+    rpdo.save()
+    rpdo["Profile velocity"].raw = 123456
+    rpdo["Following error window"].raw = 4321
+    rpdo.transmit()
+    time.sleep(0.1)
+    assert node.sdo[0x6081].raw != 123456  # pre-operational: PDOs are not processed
+    node.nmt.state = "OPERATIONAL"
+    time.sleep(0.1)
+    rpdo.transmit()
+    time.sleep(0.1)
+    assert node.sdo[0x6081].raw == 123456 and node.sdo[0x6065].raw == 4321
+    with pytest.raises(canopen.SdoAbortedError):  # a non-mappable object is refused
+        node.sdo[0x1603][1].raw = 0x10170010
+        node.sdo[0x1603][0].raw = 1
+
+
+def test_fault_injection_silence_drop_and_delay(candump, start_drives, master):
+    drives = start_drives("--silence", "5", "--drop-tpdo", "3:all")
+    _start_cyclic(master, ["X", "Y", "B1", "B2"])
+    assert drives.control("delay 4 30").startswith("ok")
+    time.sleep(0.5)
+    assert drives.control("silence 2 on").startswith("ok")
+    time.sleep(0.5)
+    frames = candump.frames()
+    ids = {f.can_id for f in frames}
+    assert 0x705 not in ids and 0x185 not in ids  # silenced from the start: no boot-up, nothing
+    assert 0x183 not in ids and 0x703 in ids  # TPDOs dropped, heartbeat alive
+    last2 = max(f.t for f in frames if f.can_id in (0x702, 0x182))
+    tail = [f for f in frames if f.t > last2]
+    assert tail and last2 < tail[-1].t - 0.3  # node 2 went quiet while the bus kept going
+    assert drives.control("silence 2 off").startswith("ok")
+    assert drives.control("bogus 1 2").startswith("error:")
+    master.sync.stop()  # the last SYNC's TPDOs: node 1 at once, node 4 30 ms after it
+    time.sleep(0.2)
+    frames = candump.frames()
+    last = {cob: max(f.t for f in frames if f.can_id == cob) for cob in (0x181, 0x184)}
+    assert 0.025 <= last[0x184] - last[0x181] < 0.08
+
+
+def test_candump_shows_every_service_cob_id(candump, start_drives, master):
+    drives = start_drives()
+    nodes = _start_cyclic(master)
+    for node in nodes:
+        node.state = "OPERATION ENABLED"
+        drives.control(f"fault {node.id} 0x5000")
+    time.sleep(0.3)
+    ids = candump.cob_ids()
+    for n in NODES:
+        for base in (0x180, 0x200, 0x580, 0x600, 0x700, 0x080):
+            assert base + n in ids, f"COB-ID 0x{base + n:03X} missing from the candump log"
+    assert 0x080 in ids and 0x000 in ids

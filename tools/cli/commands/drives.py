@@ -67,14 +67,15 @@ def run(args: argparse.Namespace) -> int:
         overrides["drives"] = {"heartbeat_ms": args.heartbeat_ms}
     if overrides:
         cfg = load_config(args.config, overrides=overrides)
-    commands = [f"silence {n} on" for n in args.silence]
-    commands += [f"delay {n} {v}" for n, v in args.delay_tpdo]
+    commands = [f"delay {n} {v}" for n, v in args.delay_tpdo]
     commands += [f"drop {n} {v}" for n, v in args.drop_tpdo]
     commands += [f"fault {n} {v}" for n, v in args.fault]
 
     drives = DriveSet(cfg)
-    for line in commands:  # check them before touching the bus: bad flags are exit 2
+    for line in commands + [f"silence {n} on" for n in args.silence]:  # bad flags: exit 2, bus untouched
         _check(drives, line)
+    for node in args.silence:
+        drives[node].silenced = True  # from power-on: not even a boot-up message
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
