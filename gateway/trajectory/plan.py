@@ -31,6 +31,8 @@ class Plan:
       still being blended in (0 for a plan without a pending blend).
     corridor_mm: largest distance of the commanded target from `path` from settled_index on, mm.
     corridor_limit_mm: the corridor it was checked against (trajectory.corridor_mm; inf for a move).
+    history: (3, 5) the targets streamed just before sample 0 (q[0] held for a plan from rest; the
+      old plan's for a replan), so a replan from any index checks continuity across the switch.
     """
 
     dt: float
@@ -49,9 +51,12 @@ class Plan:
     settled_index: int = 0
     corridor_mm: float = 0.0
     corridor_limit_mm: float = np.inf
+    history: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        for name in ("t", "pose", "q", "counts", "qd", "progress", "path", "correction"):
+        if self.history is None:
+            object.__setattr__(self, "history", np.repeat(self.q[:1], 3, axis=0))
+        for name in ("t", "pose", "q", "counts", "qd", "progress", "path", "correction", "history"):
             getattr(self, name).setflags(write=False)
 
     def __repr__(self) -> str:

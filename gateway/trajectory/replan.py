@@ -77,8 +77,7 @@ def replan(plan: Plan, index: int, correction) -> Plan:
     new_pose, roll = apply_transform(T, plan.pose[index:])
     q_new = platform.inverse(new_pose, check_limits=False)  # make_plan checks the travel of the result
     path, path_roll = apply_transform(T, plan.path)
-    before = plan.q[max(0, index - 3) : index]
-    before = np.concatenate([np.repeat(plan.q[:1], 3 - len(before), axis=0), before])
+    before = np.concatenate([plan.history, plan.q[:index]])[-3:] if index < 3 else plan.q[index - 3 : index]
     offset = q_new - q_old
     blend_s = _shortest_blend(q_old, offset, before, plan)
     for _ in range(_BLEND_TRIES):

@@ -261,6 +261,7 @@ def make_plan(
         settled_index=settled_index,
         corridor_mm=deviation,
         corridor_limit_mm=corridor_mm,
+        history=None if before is None else np.asarray(before, dtype=float)[-3:],
     )
 
 

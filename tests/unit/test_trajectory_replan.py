@@ -135,3 +135,15 @@ def test_plan_move_refuses_bad_input(cfg):
         plan_move(cfg, [0.0, 0.0, np.nan, 0.0, 0.0], [1600.0, 0.0, 1000.0, 0.0, 0.0])
     with pytest.raises(KinematicsError):
         plan_move(cfg, [0.0, 0.0, 100.0, 100.0, 0.0], [1600.0, 0.0, 5000.0, 0.0, 0.0])
+
+
+def test_replan_right_after_a_replan_keeps_the_history(plan, cfg):
+    """A second replan from sample 1 of a replanned plan checks continuity against the first plan's
+    targets (Plan.history), not against a rest that never happened."""
+    k = len(plan) // 3
+    first = replan(plan, k, homogeneous(Rotation.identity(), [0.0, 0.5, 0.0]))
+    assert np.array_equal(first.history, plan.q[k - 3 : k])
+    second = replan(first, 1, homogeneous(Rotation.identity(), [0.0, 0.0, 0.3]))
+    stream = np.vstack([plan.q[:k], first.q[:1], second.q])
+    for rate, lim in zip(fd(stream, plan.dt), limits_of(cfg)):
+        assert (np.abs(rate).max(axis=0) <= lim * (1 + TOL)).all()
