@@ -423,8 +423,8 @@ class SimDrive:
                 self._pending.clear()
             if self.node.nmt._state == NMT_OPERATIONAL and not self.silenced:
                 self._send_tpdos()
-            # The motor moves in real time: integrate the time since the last tick (bounded).
-            self._advance(min(now - self.last_tick, 3 * self._period()), now)
+            # CSP interpolation runs on the SYNC clock: every SYNC is one communication cycle period.
+            self._advance(self._period(), now)
 
     def _period(self) -> float:
         us = self._p[(0x1006, 0)]
@@ -489,7 +489,7 @@ class SimDrive:
         sm, motor = self.sm, self.motor
         if sm.enabled:
             if self.mode == MODE_CSP:
-                self._latch_csp_target(self._period())  # targets come once per SYNC period
+                self._latch_csp_target(dt)
             else:
                 halt = bool(self.controlword & CW_HALT)
                 vel = min(self._p[(0x6081, 0)], self._p[(0x607F, 0)])

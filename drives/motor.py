@@ -1,7 +1,8 @@
 """The simulated axis: a position loop with velocity and acceleration saturation, in encoder counts.
 
 The loop is first order with time constant `lag_s` (the following lag: at constant speed v the
-actual position trails the demand by about v * (lag_s + dt / 2)); its speed is clipped to `vmax`
+actual position trails the demand by v * dt * a / (1 - a), a = exp(-dt / lag_s), about
+v * (lag_s - dt / 2)); its speed is clipped to `vmax`
 and its change of speed to `amax`. The encoder reports whole counts.
 """
 
@@ -92,7 +93,7 @@ class Profile:
             new_speed = math.copysign(min(abs(new_speed), velocity), new_speed)
         step = 0.5 * (self.speed + new_speed) * dt
         self.speed = new_speed
-        if not halt and (abs(togo) <= abs(step) or (new_speed == 0.0 and abs(togo) < decel * dt * dt)):
+        if not halt and step * togo >= 0 and abs(togo) <= abs(step):
             self.demand, self.speed = self.target, 0.0  # arrived: land exactly on the target
         else:
             self.demand += step

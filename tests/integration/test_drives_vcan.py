@@ -122,30 +122,33 @@ def test_csp_follows_moving_target_within_lag(drives_process, master, vcan_confi
     node.tpdo[2].enabled = True  # mode display, following error actual 0x60F4, error code
     node.tpdo[2].save()
     _start_cyclic(master, ["X"])
-    axis = vcan_config.axes["X"]
     node.state = "OPERATION ENABLED"
+    master.sync.stop()  # from here the test is a CSP master: one target, then SYNC, every cycle
+    node.rpdo[1].stop()
+    axis = vcan_config.axes["X"]
     speed = 0.25 * axis.vmax * axis.counts_per_unit  # counts/s
-    # The drive's own lag: its first-order loop (time constant lag_s) sampled every cycle trails a
-    # ramp by `expected`; inside UML the SYNC handling jitters by a few cycles on top.
-    lag_s = vcan_config.drives.following_lag_s
-    expected = speed * CYCLE_S / (1 - math.exp(-CYCLE_S / lag_s))
-    bound = min(speed * (lag_s + 6 * CYCLE_S), axis.following_error_window * axis.counts_per_unit)
-    samples, target = [], [0]
-    node.tpdo[2].add_callback(lambda pdo: samples.append((time.monotonic(), target[0], pdo[1].raw)))
-    t0 = time.monotonic()
-    while (t := time.monotonic() - t0) < 1.5:
-        target[0] = round(speed * t)
-        node.rpdo[1]["Target position"].raw = target[0]
-        time.sleep(CYCLE_S / 2)
-    lags = [fe for ts, _, fe in samples if ts - t0 > 0.6]  # after the acceleration transient
-    assert len(lags) > 30
-    assert max(lags) <= bound, f"following error {max(lags)} counts beyond {bound:.0f}"
-    assert 0.5 * expected < statistics.median(lags) < 1.5 * expected  # a real loop trails the target
-    position = node.tpdo[1]["Position actual value"].raw
-    assert 0 < target[0] - position < speed * 10 * CYCLE_S  # end to end, with the bus's cycles of delay
-    final = target[0]
-    time.sleep(0.5)
-    assert node.sdo[0x6064].raw == final  # settles on the exact count
+    # The first-order loop (time constant lag_s), advanced one cycle per SYNC, trails a ramp by:
+    a = math.exp(-CYCLE_S / vcan_config.drives.following_lag_s)
+    expected = speed * CYCLE_S * a / (1 - a)
+    start = node.sdo[0x6064].raw
+    samples = []
+    node.tpdo[2].add_callback(lambda pdo: samples.append(pdo[1].raw))
+    for k in range(150):
+        target = start + round(speed * CYCLE_S * k)
+        node.rpdo[1]["Target position"].raw = target
+        node.rpdo[1].transmit()
+        master.sync.transmit()
+        time.sleep(CYCLE_S)
+    lags = samples[60:]  # after the acceleration transient
+    assert len(lags) > 50
+    assert max(abs(fe - expected) for fe in lags) <= 2, (
+        f"following error {lags[-5:]} vs {expected:.1f} counts"
+    )
+    for _ in range(80):  # hold the last target: the axis settles on its exact count
+        node.rpdo[1].transmit()
+        master.sync.transmit()
+        time.sleep(CYCLE_S)
+    assert node.sdo[0x6064].raw == target
     assert node.sdo[0x606C].raw == 0 and node.sdo[0x60F4].raw == 0
     node.state = "SWITCH ON DISABLED"
 
