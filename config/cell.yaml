@@ -52,6 +52,22 @@ zenoh:                        # loopback only, multicast scouting always off
 trajectory:
   path: standard_path.csv     # target-centre path in the nacelle frame B
   corridor_mm: 0.5
+  velocity_fraction: 0.9      # share of each vmax the offline plan uses; the rest is for corrections
+  acceleration_fraction: 0.85
+  jerk_fraction: 0.85
+  max_duration_s: 1800.0
   nacelle:                    # A_T_B (eq. 8): frame B in frame A
     position_mm: [1600.0, 20.0, 1050.0]
     beta_deg: 0.0
+
+correction:                   # online correction from vision (BRIEF section 4)
+  threshold_mm: 0.2           # no correction below both thresholds
+  threshold_deg: 0.02
+  max_step_mm: 5.0            # authority per measurement
+  max_step_deg: 0.5
+  max_total_mm: 15.0          # authority in total
+  max_total_deg: 1.0
+  max_age_s: 0.5              # older measurements (by stamp) are stale
+  max_future_s: 0.05
+  max_jump_mm: 25.0           # implausible deviation: rejected
+  max_jump_deg: 2.0
