@@ -178,6 +178,7 @@ class SimDrive:
     def attach(self, network: canopen.Network) -> None:
         """Join `network`; SDO requests go through the NMT gate, NMT resets reboot the node."""
         self.network = network
+        self._sync_cob = self._master_cob = None
         network.add_node(self.node)
         sdo = self.node.sdo
         network.unsubscribe(sdo.rx_cobid, sdo.on_request)
@@ -189,7 +190,10 @@ class SimDrive:
             for t in list(self._timers):
                 t.cancel()
             self.node.nmt.stop_heartbeat()
-            self.node.tpdo.stop()
+            if self.network is not None:  # so the node can join a network again (restart)
+                self.network.subscribe(self.node.sdo.rx_cobid, self.node.sdo.on_request)
+                self.node.remove_network()
+                self.network = None
 
     def boot(self) -> None:
         """Reset application: dictionary to its defaults plus the axis config, then boot-up."""

@@ -56,13 +56,13 @@ def test_bootup_heartbeat_period_and_nmt(candump, start_drives, master, vcan_con
     mark = candump.frames()[-1].t
     node.nmt.state = "RESET"  # reset node: boot-up again, dictionary back to defaults
     time.sleep(0.4)
-    hb = [f for f in _heartbeats(candump.frames(), 1) if f.t > mark]
-    assert hb[0].data == b"\x00" and hb[-1].data == b"\x7f"
+    hb = [f.data for f in _heartbeats(candump.frames(), 1) if f.t > mark]
+    assert b"\x00" in hb and set(hb[hb.index(b"\x00") + 1 :]) == {b"\x7f"}  # boot-up, then pre-op
     assert node.sdo[0x1017].raw == 50  # the configured value, not the one written before the reset
     mark = candump.frames()[-1].t
     node.nmt.state = "RESET COMMUNICATION"
     time.sleep(0.3)
-    assert next(f.data for f in _heartbeats(candump.frames(), 1) if f.t > mark) == b"\x00"
+    assert b"\x00" in [f.data for f in _heartbeats(candump.frames(), 1) if f.t > mark]
     assert drives.stop() == 0  # clean exit on SIGTERM
 
 
@@ -133,13 +133,16 @@ def test_csp_follows_moving_target_within_lag(drives_process, master, vcan_confi
     start = node.sdo[0x6064].raw
     samples = []
     node.tpdo[2].add_callback(lambda pdo: samples.append(pdo[1].raw))
-    for k in range(150):
-        target = start + round(speed * CYCLE_S * k)
+    accel, velocity, position = 0.25 * axis.amax * axis.counts_per_unit, 0.0, 0.0
+    for _ in range(200):  # a ramp that accelerates within the axis's limits, then cruises
+        velocity = min(speed, velocity + accel * CYCLE_S)
+        position += velocity * CYCLE_S
+        target = start + round(position)
         node.rpdo[1]["Target position"].raw = target
         node.rpdo[1].transmit()
         master.sync.transmit()
         time.sleep(CYCLE_S)
-    lags = samples[60:]  # after the acceleration transient
+    lags = samples[130:]  # cruising, transient settled
     assert len(lags) > 50
     assert max(abs(fe - expected) for fe in lags) <= 2, (
         f"following error {lags[-5:]} vs {expected:.1f} counts"

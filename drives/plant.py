@@ -1,0 +1,61 @@
+"""The simulated cell's plant: where the engine really is, seen from the true nacelle.
+
+The gateway plans in the calibrated nacelle frame A_T_B of the config (eq. 8). Calibration is
+never exact: the real nacelle sits at A_T_B * E, E being the calibration error. The camera is fixed
+to the real nacelle, so it sees the target in the TRUE frame B; that is what the camera simulator
+renders and what the final errors of a run are measured against.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from gateway.config import CellConfig
+from gateway.kinematics import PosePlatform
+from gateway.trajectory.path import homogeneous, nacelle_transform, path_transforms, pose_transforms
+
+
+@dataclass(frozen=True)
+class CalibrationError:
+    """E = [RotZ(yaw) RotY(pitch), offset]: the true nacelle frame in the calibrated one.
+
+    The defaults are the brief's closed-loop case: 0.3 deg yaw, 0.2 deg pitch, 3 mm offset.
+    """
+
+    yaw_deg: float = 0.3
+    pitch_deg: float = 0.2
+    offset_mm: tuple[float, float, float] = (0.0, 3.0 / np.sqrt(2.0), 3.0 / np.sqrt(2.0))
+
+    def transform(self) -> np.ndarray:
+        rot = Rotation.from_euler("ZY", [self.yaw_deg, self.pitch_deg], degrees=True)
+        return homogeneous(rot, self.offset_mm)
+
+
+class CellPlant:
+    """Ground truth of the simulated cell for a given calibration error."""
+
+    def __init__(self, cfg: CellConfig, error: CalibrationError | None = None):
+        self.platform = PosePlatform.from_config(cfg)
+        self.error = error or CalibrationError()
+        self.A_T_Btrue = nacelle_transform(cfg) @ self.error.transform()
+        self._Btrue_T_A = np.linalg.inv(self.A_T_Btrue)
+
+    def target_in_B(self, q) -> np.ndarray:
+        """True target pose [x, y, z (mm), roll, pitch, yaw (deg)] in the real nacelle frame for axes q.
+
+        Angles follow the vision contract: R = Rotation.from_euler('xyz', [roll, pitch, yaw]).
+        """
+        T = self._Btrue_T_A @ pose_transforms(self.platform.forward(np.asarray(q, dtype=float)))
+        rpy = Rotation.from_matrix(T[:3, :3]).as_euler("xyz", degrees=True)
+        return np.concatenate([T[:3, 3], rpy])
+
+    def error_to(self, q, goal_B) -> tuple[float, float]:
+        """(distance mm, engine-axis angle deg) of the real target from a path pose [x, z, alpha] in B."""
+        T = self._Btrue_T_A @ pose_transforms(self.platform.forward(np.asarray(q, dtype=float)))
+        G = path_transforms(np.atleast_2d(np.asarray(goal_B, dtype=float)))[0]
+        distance = float(np.linalg.norm(T[:3, 3] - G[:3, 3]))
+        cos = float(np.clip(T[:3, 0] @ G[:3, 0], -1.0, 1.0))
+        return distance, float(np.degrees(np.arccos(cos)))
