@@ -220,7 +220,7 @@ class Gateway:
         finally:
             for link in lost:
                 link.active = True
-        off = [lk for lk in master.links if lk.state != "OPERATION ENABLED"]
+        off = [lk for lk in master.links if lk in lost or lk.state != "OPERATION ENABLED"]
         master.enable(off)
         self._wait(lambda: all(loop.enabled), 1.0, "the loop to see every drive enabled")
         loop.clear_fault()

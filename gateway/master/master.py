@@ -19,6 +19,7 @@ Lifecycle (like a ros2_control hardware interface):
 from __future__ import annotations
 
 import logging
+import struct
 import threading
 import time
 from collections import deque
@@ -38,6 +39,7 @@ NMT_STATES = {0: "BOOT-UP", 4: "STOPPED", 5: "OPERATIONAL", 127: "PRE-OPERATIONA
 NMT_OPERATIONAL = 5
 _NMT_RESET_COMMUNICATION = 0x82
 STATUSWORD_FAULT = 0x0008
+_INT32 = struct.Struct("<i")
 
 
 class MasterError(RuntimeError):
@@ -88,6 +90,8 @@ class AxisLink:
     emergencies: deque = field(default_factory=lambda: deque(maxlen=32))
     target_var: object = None
     target_pdo: object = None
+    target_msg: can.Message | None = None
+    target_offset: int = 0
     control_pdo: object = None
     control_sent: bytes = b""
     active: bool = True
@@ -119,6 +123,7 @@ class Master:
         self.sync_count = 0
         self._feedback = threading.Condition()
         self._heartbeat_task = None
+        self._sync_msg = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
 
     # -- lifecycle ---------------------------------------------------------------------------
     def open(self) -> Master:
@@ -245,12 +250,21 @@ class Master:
 
     # -- cyclic path: non-blocking ---------------------------------------------------------
     def write_targets(self, counts) -> None:
-        """Target positions into the RPDOs and send them (the controlword PDO only when it changed)."""
+        """Target positions into the RPDOs and send them (the controlword PDO only when it changed).
+
+        The frames are prebuilt can.Messages updated in place: the controlword bytes come from
+        canopen's PDO map (where BaseNode402 writes it), the INTEGER32 target is packed at its
+        mapped offset. One bus.send per frame under the network's send lock, nothing allocated.
+        """
+        bus, lock = self._bus, self.network.send_lock
         for link, value in zip(self.links, counts):
             if not link.active:
                 continue
-            link.target_var.raw = value
-            link.target_pdo.transmit()
+            msg = link.target_msg
+            msg.data[:] = link.target_pdo.data
+            _INT32.pack_into(msg.data, link.target_offset, value)
+            with lock:
+                bus.send(msg)
             if link.control_pdo is not None:
                 data = bytes(link.control_pdo.data)
                 if data != link.control_sent:
@@ -258,9 +272,10 @@ class Master:
                     link.control_sent = data
 
     def sync(self) -> None:
-        """Produce one SYNC."""
+        """Produce one SYNC (a prebuilt frame)."""
         self.sync_count += 1
-        self.network.send_message(0x80, b"")
+        with self.network.send_lock:
+            self._bus.send(self._sync_msg)
 
     def wait_feedback(self, timeout_s: float) -> bool:
         """Block until every node that answered the previous SYNC has answered the last one.
@@ -327,6 +342,7 @@ class Master:
         sdo[0x6065].raw = round(axis_cfg.following_error_window * cpu)
         sdo[0x607D][1].raw = round(axis_cfg.min * cpu)
         sdo[0x607D][2].raw = round(axis_cfg.max * cpu)
+        old_cw = node.rpdo_pointers[0x6040].raw if 0x6040 in node.rpdo_pointers else 0
         node.pdo.read()
         for maps, specs in ((node.rpdo.map, self.layout.rpdos), (node.tpdo.map, self.layout.tpdos)):
             wanted = {spec.number: spec for spec in specs}
@@ -341,7 +357,11 @@ class Master:
                 pdo_map.save()
         for pdo_map in node.tpdo.map.values():
             pdo_map.callbacks.clear()  # a reconfiguration must not stack callbacks
+        node.rpdo_pointers.clear()  # point BaseNode402 at the new map's variables
+        node.tpdo_pointers.clear()
+        node.tpdo_values.clear()
         node.setup_pdos(upload=False)
+        node.rpdo_pointers[0x6040].raw = old_cw  # a reconfigured, still enabled drive stays enabled
         self._bind_cyclic(link)
 
     def _bind_cyclic(self, link: AxisLink) -> None:
@@ -349,6 +369,10 @@ class Master:
         node = link.node
         link.target_var = node.rpdo_pointers[0x607A]
         link.target_pdo = link.target_var.pdo_parent
+        link.target_offset = link.target_var.offset // 8
+        link.target_msg = can.Message(
+            arbitration_id=link.target_pdo.cob_id, data=bytearray(link.target_pdo.data), is_extended_id=False
+        )
         control = node.rpdo_pointers[CONTROLWORD[0]].pdo_parent
         link.control_pdo = None if control is link.target_pdo else control
         link.control_sent = b""

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import sys
 import time
 from typing import Protocol
 
@@ -22,18 +23,27 @@ class Clock(Protocol):
 
     def sleep_until(self, deadline_ns: int) -> None: ...
 
+    def release(self) -> None: ...
+
 
 class MonotonicClock:
     """time.monotonic_ns with a sleep-then-spin wait: sleep to `spin_ns` before the deadline, then spin.
 
     Sleeping alone overshoots by the timer slack and the scheduler's wake-up latency (about 100 us
     p99 here); the last `spin_ns` are burnt on the CPU to hit the deadline within a microsecond.
+
+    Other Python threads of the process (the CAN notifier, simulated drives) would take the GIL
+    during the spin: from the spin's start until `release()` (called right after the SYNC) the
+    interpreter's switch interval is raised to `hold_s`, so the spinning thread keeps the GIL
+    through its deadline; `release()` restores `switch_s` for the rest of the cycle.
     """
 
     stepped = False
 
-    def __init__(self, spin_ns: int = 200_000):
+    def __init__(self, spin_ns: int = 200_000, switch_s: float = 5e-5, hold_s: float = 0.005):
         self.spin_ns = spin_ns
+        self.switch_s = switch_s
+        self.hold_s = hold_s
 
     def now_ns(self) -> int:
         return time.monotonic_ns()
@@ -43,8 +53,12 @@ class MonotonicClock:
         remaining = deadline_ns - self.spin_ns - now()
         if remaining > 0:
             time.sleep(remaining / 1e9)
+        sys.setswitchinterval(self.hold_s)
         while now() < deadline_ns:
             pass
+
+    def release(self) -> None:
+        sys.setswitchinterval(self.switch_s)
 
 
 class SteppedClock:
@@ -60,6 +74,9 @@ class SteppedClock:
 
     def sleep_until(self, deadline_ns: int) -> None:
         self._now = max(self._now, deadline_ns)
+
+    def release(self) -> None:
+        pass
 
 
 def set_realtime(priority: int) -> str:
@@ -81,3 +98,26 @@ def set_realtime(priority: int) -> str:
     except (PermissionError, OSError) as exc:
         return f"normal scheduling: SCHED_FIFO {priority} refused ({exc.strerror or exc})"
     return f"SCHED_FIFO priority {priority}"
+
+
+def set_threads_realtime(priority: int, skip: set[int] = frozenset()) -> int:
+    """SCHED_FIFO at `priority` for every other live Python thread of this process (by native id).
+
+    A thread that holds the GIL and is preempted by another process stalls the loop thread (a
+    priority inversion through the GIL): giving the CAN notifier and the helper threads a real-time
+    priority just below the loop's avoids it. Returns how many threads were changed (0 without
+    permission).
+    """
+    import threading
+
+    changed = 0
+    for thread in threading.enumerate():
+        tid = thread.native_id
+        if tid is None or tid in skip or thread is threading.current_thread():
+            continue
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            changed += 1
+        except (PermissionError, OSError, ProcessLookupError):
+            pass
+    return changed

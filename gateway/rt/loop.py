@@ -27,7 +27,6 @@ from __future__ import annotations
 import gc
 import logging
 import math
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -48,7 +47,6 @@ _STATE_INDEX = {s: i for i, s in enumerate(STATES)}
 _HIST = 8
 _SETTLE_S = 5.0
 _STATUS_WINDOW = 2048
-_SWITCH_INTERVAL_S = 0.0005
 
 
 class CommandError(ValueError):
@@ -160,7 +158,6 @@ class RtLoop:
         if realtime:
             self.scheduling = set_realtime(self.cfg.gateway.rt_priority)
             self.event("loop_start", scheduling=self.scheduling, cycle_ms=self.cfg.cycle_ms)
-            sys.setswitchinterval(_SWITCH_INTERVAL_S)  # other Python threads yield the GIL sooner
         gc.collect()
         gc.freeze()  # everything alive now is never scanned again
         gc_was = gc.isenabled()
@@ -189,8 +186,13 @@ class RtLoop:
         links = master.links
         with self.lock:
             # 1. next planned sample (job, move or hold) ----------------------------------------
+            dropped = None
             for i, link in enumerate(links):
                 on = link.state == "OPERATION ENABLED"
+                if self.enabled[i] and not on and self.state not in ("DISABLED", "ENABLING", "FAULT"):
+                    dropped = Fault(
+                        "drive_fault", link.axis, f"{link.label} left OPERATION ENABLED (now {link.state})"
+                    )
                 if on and not self.enabled[i]:  # enable without a jump: hold where it is
                     if self.playback is None:
                         self.hold_q[i] = link.actual / self.cpu[i]
@@ -225,8 +227,9 @@ class RtLoop:
         late = written > deadline
         clock.sleep_until(deadline)
         # 5. SYNC ---------------------------------------------------------------------------------
+        sent = clock.now_ns()  # the frame is handed to the bus now
         master.sync()
-        sent = clock.now_ns()
+        clock.release()
         # 6. feedback --------------------------------------------------------------------------
         if clock.stepped:
             master.wait_feedback(self.feedback_wait_s)
@@ -238,8 +241,17 @@ class RtLoop:
             self.ferr[i] = (applied - link.actual) / self.cpu[i]
         # 7. supervision ---------------------------------------------------------------------------
         stats = self.stats
-        fault = bad or self.supervisor.check(
-            links, self.enabled, self.ferr, master.sync_count, stats.consecutive_overruns, not clock.stepped
+        fault = (
+            bad
+            or dropped
+            or self.supervisor.check(
+                links,
+                self.enabled,
+                self.ferr,
+                master.sync_count,
+                stats.consecutive_overruns,
+                not clock.stepped,
+            )
         )
         if fault is not None:
             self.on_fault(fault)

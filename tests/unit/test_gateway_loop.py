@@ -1,7 +1,9 @@
-"""The gateway on python-can's virtual bus with the simulated drives in-process, on a stepped clock.
+"""The gateway on python-can's virtual bus with the simulated drives in-process.
 
-Real canopen master, real drive simulator, real PDO/SYNC/heartbeat/EMCY traffic; only the clock is
-stepped so a few seconds of motion take a fraction of that.
+Real canopen master, real drive simulator, real PDO/SYNC/heartbeat/EMCY traffic, on the wall clock
+(sleeping to each deadline, no spin, so the shared test machine is not loaded). Stand-in plans
+of one to three seconds keep the file short. The drives' SYNC-loss and the gateway's
+feedback-loss limits are relaxed so a stalled test machine does not fake a fault.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from gateway.daemon import Gateway
 from gateway.kinematics import PosePlatform
 from gateway.master import Master, MasterError
 from gateway.record import STATES, read_record
-from gateway.rt.clock import SteppedClock
+from gateway.rt.clock import MonotonicClock
 from gateway.rt.loop import CommandError, Job
 
 _channels = itertools.count()
@@ -49,10 +51,10 @@ def line_plan(cfg, q0, q1, seconds: float) -> LinePlan:
     return LinePlan(cfg.cycle_s, q, PosePlatform.from_config(cfg).forward(q))
 
 
-def wait_for(predicate, timeout: float = 20.0) -> None:
+def wait_for(predicate, timeout: float = 20.0, loop=None) -> None:
     deadline = time.monotonic() + timeout
     while not predicate():
-        assert time.monotonic() < deadline, "timed out"
+        assert time.monotonic() < deadline, f"timed out; fault: {loop.fault if loop else None}"
         time.sleep(0.005)
 
 
@@ -60,13 +62,21 @@ def wait_for(predicate, timeout: float = 20.0) -> None:
 def cell(tmp_path):
     """(cfg, drives, gateway): enabled and holding, on a private virtual channel."""
 
-    def make(**gateway_overrides):
+    def make(**overrides):
         channel = f"gw-test-{next(_channels)}"
-        over = {"can": {"channel": channel}, "gateway": {"record_dir": str(tmp_path), **gateway_overrides}}
+        over = {
+            "can": {"channel": channel},
+            "gateway": {"record_dir": str(tmp_path), "feedback_loss_cycles": 100},
+            "drives": {"sync_loss_periods": 100},
+            **overrides,
+        }
         cfg = load_config(overrides=over)
         drives = DriveSet(cfg, can.Bus(interface="virtual", channel=channel)).start()
         gw = Gateway(
-            cfg, bus=can.Bus(interface="virtual", channel=channel), clock=SteppedClock(), record_dir=tmp_path
+            cfg,
+            bus=can.Bus(interface="virtual", channel=channel),
+            clock=MonotonicClock(spin_ns=0),
+            record_dir=tmp_path,
         )
         gw.configure()
         gw.activate()
@@ -117,7 +127,7 @@ def test_job_ends_at_plan_end_and_record_stays_within_limits(cell):
     q0 = np.array(loop.current_q())
     plan = line_plan(cfg, q0, Q1, 1.5)
     loop.start_job(Job("line", [plan], id=1))
-    wait_for(lambda: loop.state == "IDLE")
+    wait_for(lambda: loop.state == "IDLE", loop=loop)
     assert loop.job.state == "completed"
     tol = np.array(loop.end_tol)
     assert (np.abs(np.array(loop.current_q()) - Q1) <= tol).all()  # stated tolerance: end_tolerance x window
@@ -146,11 +156,14 @@ def test_pause_stops_on_the_path_and_resume_completes(cell):
     wait_for(lambda: loop.state == "PAUSED")
     at = loop.job.paused_at
     assert 300 < at["index"] < len(plan.q) - 1
-    held = loop.current_q()
-    time.sleep(0.1)
-    assert np.allclose(loop.current_q(), held, atol=1e-3)
+    paused_q = np.array([at["axes"][n] for n in AXIS_NAMES])
+    assert np.allclose(
+        plan.q[int(at["index"])], paused_q, atol=np.abs(np.diff(plan.q, axis=0)).max()
+    )  # on the path
+    time.sleep(0.5)  # the drives settle on the held target (their loops overshoot a little)
+    assert (np.abs(np.array(loop.current_q()) - paused_q) <= np.array(loop.end_tol)).all()
     loop.resume()
-    wait_for(lambda: loop.state == "IDLE")
+    wait_for(lambda: loop.state == "IDLE", loop=loop)
     assert loop.job.state == "completed"
 
 
@@ -180,7 +193,7 @@ def test_emcy_stops_job_with_cause_and_resume_after_reset_completes(cell):
     result = gw.reset()
     assert result["re_enabled"] == ["B1"] and loop.state == "PAUSED"
     loop.resume()
-    wait_for(lambda: loop.state == "IDLE")
+    wait_for(lambda: loop.state == "IDLE", loop=loop)
     assert loop.job.state == "completed"
     assert (np.abs(np.array(loop.current_q()) - Q1) <= np.array(loop.end_tol)).all()
 
@@ -195,7 +208,8 @@ def test_silenced_drive_stops_all_axes_within_heartbeat_timeout(cell):
     drives["Y"].silence(True)
     wait_for(lambda: loop.state == "FAULT")
     detected = time.monotonic_ns()
-    assert (loop.fault.kind, loop.fault.axis) == ("heartbeat", "Y"), loop.fault.message
+    # a silent node is caught by its missing TPDOs (feedback_loss_cycles) or its heartbeat, first wins
+    assert loop.fault.kind in ("heartbeat", "feedback") and loop.fault.axis == "Y", loop.fault.message
     # heartbeat timeout, plus one heartbeat period (the silence starts up to one period after the last
     # beat) and a few stepped cycles of margin
     assert (detected - last_hb) / 1e6 < cfg.gateway.heartbeat_timeout_ms + cfg.gateway.heartbeat_ms + 50
@@ -207,7 +221,7 @@ def test_silenced_drive_stops_all_axes_within_heartbeat_timeout(cell):
     gw.reset()
     assert loop.state == "PAUSED"
     loop.resume()
-    wait_for(lambda: loop.state == "IDLE")
+    wait_for(lambda: loop.state == "IDLE", loop=loop)
     assert loop.job.state == "completed"
 
 
@@ -222,7 +236,8 @@ def test_following_error_beyond_gateway_window_faults(cell):
 
 
 def test_limit_about_to_be_crossed_stops_before_the_drive_sees_it(cell):
-    cfg, drives, gw = cell()
+    y = load_config().axes["Y"].model_dump()
+    cfg, drives, gw = cell(axes={"Y": {**y, "max": 6.0}})  # a short travel, so the test is short
     loop = gw.loop
     beyond = Q1.copy()
     beyond[1] = cfg.axes["Y"].max + 5.0
