@@ -481,7 +481,10 @@ class SimDrive:
             if hb & 0xFFFF and self.master_seen and (now - self.master_seen) * 1000 > hb & 0xFFFF:
                 self.master_seen = 0.0
                 self._fault(ERR_HEARTBEAT)
-            if now - self.last_tick > 1.5 * period:  # no SYNC: the drive's own clock runs the loop
+            csp_enabled = self.sm.enabled and self.mode == MODE_CSP
+            if not csp_enabled and now - self.last_tick > 1.5 * period:
+                # No SYNC: the drive's own clock runs ramps and profiles. Enabled CSP waits for SYNC
+                # (its interpolation is SYNC-locked) until the loss-of-SYNC fault.
                 self._advance(min(now - self.last_tick, 3 * period), now)
 
     def _on_master_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:

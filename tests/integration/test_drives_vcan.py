@@ -147,13 +147,20 @@ def test_csp_follows_moving_target_within_lag(drives_process, master, vcan_confi
     assert max(abs(fe - expected) for fe in lags) <= 2, (
         f"following error {lags[-5:]} vs {expected:.1f} counts"
     )
-    for _ in range(80):  # hold the last target: the axis settles on its exact count
+    held = 0
+    while held < 40:  # brake within the limits, then hold: the axis settles on its exact count
+        held += velocity == 0
+        velocity = max(0.0, velocity - accel * CYCLE_S)
+        position += velocity * CYCLE_S
+        target = start + round(position)
+        node.rpdo[1]["Target position"].raw = target
         node.rpdo[1].transmit()
         master.sync.transmit()
         time.sleep(CYCLE_S)
     assert node.sdo[0x6064].raw == target
     assert node.sdo[0x606C].raw == 0 and node.sdo[0x60F4].raw == 0
-    node.state = "SWITCH ON DISABLED"
+    node.sdo[0x6040].raw = 0x00  # disable voltage over SDO (no cyclic PDOs any more)
+    assert node.sdo[0x6041].raw & 0x4F == 0x40
 
 
 def test_following_error_raises_emcy_8611_and_fault(candump, drives_process, master, vcan_config):
