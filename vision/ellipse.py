@@ -50,20 +50,23 @@ class EllipseEstimate:
     visible_fraction: float = 1.0
 
 
-def bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Exact bilinear interpolation (OpenCV's remap quantizes positions to 1/32 px); NaN outside."""
+def _corners(img: np.ndarray, x: np.ndarray, y: np.ndarray):
     h, w = img.shape
     x0 = np.floor(x)
     y0 = np.floor(y)
     ok = (x0 >= 0) & (y0 >= 0) & (x0 < w - 1) & (y0 < h - 1)
     xi = np.where(ok, x0, 0).astype(np.intp)
     yi = np.where(ok, y0, 0).astype(np.intp)
-    fx = x - x0
-    fy = y - y0
     a = img[yi, xi]
     b = img[yi, xi + 1]
     c = img[yi + 1, xi]
     d = img[yi + 1, xi + 1]
+    return ok, x - x0, y - y0, a, b, c, d
+
+
+def bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Exact bilinear interpolation (OpenCV's remap quantizes positions to 1/32 px); NaN outside."""
+    ok, fx, fy, a, b, c, d = _corners(img, x, y)
     out = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
     return np.where(ok, out, np.nan)
 
@@ -114,8 +117,8 @@ def _blobs(gray: np.ndarray) -> list[_Blob]:
         axes = np.array([w, h]) * scale
         P, N = _ellipse_points(centre, axes, ang, t)
         step = min(2.0, 0.1 * min(axes))
-        inside = bilinear(gray.astype(np.float32), *(P - step * N).T)
-        outside = bilinear(gray.astype(np.float32), *(P + step * N).T)
+        inside = bilinear(gray, *(P - step * N).T)
+        outside = bilinear(gray, *(P + step * N).T)
         if np.isnan(inside).any() or np.isnan(outside).any():
             continue
         out.append(_Blob(centre, axes, ang, bool(np.mean(inside) < np.mean(outside))))
@@ -248,8 +251,8 @@ def refine_edge(img, blob, k, dark_inside, half_width, cam: Camera) -> EdgeFit |
     edge sits mid-window (the coarse contour can be a pixel or more off)."""
     circumference = np.pi * blob.axes.sum() / 2
     n = int(np.clip(circumference, 64, 2048))
-    for _ in range(2):
-        pts, ok = edge_profiles(img, blob, dark_inside, half_width, n)
+    for n_pass in (max(n // 4, 64), n):  # a sparse pass to re-centre, then every pixel of the edge
+        pts, ok = edge_profiles(img, blob, dark_inside, half_width, n_pass)
         if ok.sum() < 20:
             return None
         fit = _robust_conic(pts[ok])
@@ -317,7 +320,7 @@ def pose_from_conics(fits: list[EdgeFit], target: RingTarget, cam: Camera) -> tu
 def estimate(gray: np.ndarray, target: RingTarget, cam: Camera) -> EllipseEstimate:
     """Stage 1 on a grayscale image; raises TargetNotFound with the reason when it cannot."""
     match, s = detect(gray, target)
-    img = gray.astype(np.float32)
+    img = gray  # sampled directly: bilinear() promotes to float
     edges = target.edges
     gaps = np.diff(np.concatenate([[0.0], edges, [target.plate_mm]]))
     ref = max(match, key=lambda m: edges[m])

@@ -163,18 +163,24 @@ def _unfold(img, plane: PlanePose, target: RingTarget, cam: Camera, n_angles: in
     grid = Unfolding(target, cam.fx / plane.X0[2], n_angles)
     uv = grid.pixels(plane, cam)
     D = _sample(img, uv)
-    valid = np.isfinite(D)
-    if valid.mean() < 0.5:
-        raise ValueError("refinement could not sample the target (off the image)")
-    # Image gradient at the samples (central differences), chained with d(uv)/dp.
     dx, dy = np.array([1.0, 0.0]), np.array([0.0, 1.0])
     gx = 0.5 * (_sample(img, uv + dx) - _sample(img, uv - dx))
     gy = 0.5 * (_sample(img, uv + dy) - _sample(img, uv - dy))
+    valid = np.isfinite(D)
+    if valid.mean() < 0.5:
+        raise ValueError("refinement could not sample the target (off the image)")
+    # d(uv)/dp varies slowly across a band: take it at each band's ring radius, chain it with
+    # the image gradient at every sample.
+    bands = np.unique(grid.band)
+    centre = np.array([np.flatnonzero(grid.band == k)[np.count_nonzero(grid.band == k) // 2] for k in bands])
+    at = np.searchsorted(bands, grid.band)
+    R, PHI = grid.R[:, centre], grid.PHI[:, centre]
+    base = cam.project(plane.points(R, PHI))
     J = np.empty((*D.shape, 4))
     for i in range(4):
         dp = np.zeros(4)
         dp[i] = eps[i]
-        duv = (grid.pixels(perturbed(plane, dp, cam), cam) - uv) / eps[i]
+        duv = ((cam.project(perturbed(plane, dp, cam).points(R, PHI)) - base) / eps[i])[:, at]
         J[..., i] = gx * duv[..., 0] + gy * duv[..., 1]
     # Samples off the image: fill with the column mean, leave them to the sparse term.
     colmean = np.nanmean(np.where(valid, D, np.nan), axis=0)
@@ -193,7 +199,7 @@ def _restore_depth(img, plane: PlanePose, target: RingTarget, cam: Camera, n_ang
     """A warm start may have a stale depth: put the edges back inside their sampling bands."""
     for _ in range(3):
         z = plane.X0[2]
-        plane = _depth_from_profile(img, plane, target, cam, n_angles)
+        plane = _depth_from_profile(img, plane, target, cam, max(n_angles // 4, 64))
         if abs(plane.X0[2] / z - 1.0) < 1e-3:
             break
     return plane
@@ -206,8 +212,8 @@ def refine(
     cam: Camera,
     n_angles: int = 256,
     max_outer: int = 8,
-    tol_px: float = 2e-3,
-    inner_iter: int = 12,
+    tol_px: float = 5e-3,
+    inner_iter: int = 8,
 ) -> LowRankResult:
     """Iterate linearized TILT from `plane` (the ellipse estimate, or any guess in its basin)."""
     plane = _restore_depth(img, plane, target, cam, n_angles)
@@ -215,7 +221,9 @@ def refine(
     it = 0
     while it < max_outer:
         it += 1
-        D, J, inside, _ = _unfold(img, plane, target, cam, n_angles)
+        # Coarse to fine: the first, largest step on half the angles, then the full sampling.
+        angles = n_angles // 2 if it == 1 and max_outer > 1 else n_angles
+        D, J, inside, _ = _unfold(img, plane, target, cam, angles)
         # TILT's normalization (D / ||D||_F, and its Jacobian) so shrinking contrast is no solution.
         nD = np.linalg.norm(D)
         Dn = D / nD
@@ -226,9 +234,9 @@ def refine(
         _, E, dq = inexact_alm(Dn, Jf / scale, lam, max_iter=inner_iter)
         plane = perturbed(plane, dq / scale, cam)
         step = float(np.max(np.abs(dq)))
-        if step < tol_px:
+        if step < tol_px and angles == n_angles:
             break
-    plane = _depth_from_profile(img, plane, target, cam, n_angles)
+    plane = _depth_from_profile(img, plane, target, cam, max(n_angles // 4, 64))
     # Linearized residual at the updated pose (D + J dtau - A = E) in units of the ring contrast:
     # occluded or cluttered samples (errors above a quarter of it) are counted, the rest is noise.
     Ec = np.abs(E * nD)
