@@ -231,19 +231,26 @@ def refine(
         Jf = Jf - np.outer(Dn.ravel(), Dn.ravel() @ Jf)
         scale = _param_scale(target, cam, plane)
         lam = 1.0 / np.sqrt(max(D.shape))
-        _, E, dq = inexact_alm(Dn, Jf / scale, lam, max_iter=inner_iter)
+        _, _, dq = inexact_alm(Dn, Jf / scale, lam, max_iter=inner_iter)
         plane = perturbed(plane, dq / scale, cam)
         step = float(np.max(np.abs(dq)))
         if step < tol_px and angles == n_angles:
             break
     plane = _depth_from_profile(img, plane, target, cam, max(n_angles // 4, 64))
-    # Linearized residual at the updated pose (D + J dtau - A = E) in units of the ring contrast:
-    # occluded or cluttered samples (errors above a quarter of it) are counted, the rest is noise.
-    Ec = np.abs(E * nD)
-    outlier = Ec > 0.25
-    sparse = float(np.mean(outlier))
-    resid = float(np.sqrt(np.mean(Ec[~outlier] ** 2))) if not outlier.all() else 1.0
+    resid, sparse = rank_one_residual(D)
     return LowRankResult(plane, it, step < tol_px, step, resid, sparse, inside)
+
+
+def rank_one_residual(D: np.ndarray) -> tuple[float, float]:
+    """Distance of a normalized unfolding from rank one, in units of the ring contrast: RMS of the
+    inliers (the noise level when the pose is right) and the share of samples off by more than a
+    quarter of the contrast (occlusion, clutter)."""
+    _, V = np.linalg.eigh(D.T @ D)
+    v = V[:, -1]
+    err = np.abs(D - np.outer(D @ v, v))
+    outlier = err > 0.25
+    rms = float(np.sqrt(np.mean(err[~outlier] ** 2))) if not outlier.all() else 1.0
+    return rms, float(np.mean(outlier))
 
 
 def track(
