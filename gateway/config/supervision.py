@@ -20,6 +20,9 @@ class GatewayConfig(Section):
     node_id: the gateway's own node id: it produces a heartbeat that the drives consume (0x1016).
     max_bus_load: refuse a configuration whose worst-case bus load exceeds this share (0..1).
     pdo_layout: "standard" (controlword + target / statusword + position) or "lean" (see README).
+    sync_source: "auto" (kernel-timed on socketcan, else produced by the loop), "kernel" (socketcan's
+      broadcast manager sends SYNC every cycle, the loop follows it) or "loop" (the loop sends SYNC
+      at its absolute deadlines).
     rt_priority: SCHED_FIFO priority of the loop thread (1..99), 0 = normal scheduling.
     spin_us: the loop sleeps to this long before each deadline, then spins on the clock, us.
     overrun_limit: this many consecutive overrun cycles is a fault.
@@ -43,6 +46,7 @@ class GatewayConfig(Section):
     node_id: NodeId = 127
     max_bus_load: Annotated[float, Field(gt=0, le=1.0)] = 0.8
     pdo_layout: Literal["standard", "lean"] = "standard"
+    sync_source: Literal["auto", "kernel", "loop"] = "auto"
     rt_priority: Annotated[int, Field(ge=0, le=99)] = 0
     spin_us: Annotated[float, Field(ge=0, le=5000)] = 200.0
     overrun_limit: Annotated[int, Field(ge=1)] = 5

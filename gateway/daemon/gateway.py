@@ -89,14 +89,29 @@ class Gateway:
         self.master.start_heartbeat()
         self.loop.event("configured", nodes=[link.node_id for link in self.master.links])
 
+    @property
+    def sync_source(self) -> str:
+        return "kernel (socketcan BCM)" if self.master.kernel_sync else "loop"
+
     def activate(self) -> None:
         realtime = not self.loop.clock.stepped
+        source = self.cfg.gateway.sync_source
+        if source == "kernel" and self.cfg.can.interface != "socketcan":
+            raise MasterError(f"gateway.sync_source kernel needs socketcan, not {self.cfg.can.interface}")
+        if realtime and (source == "kernel" or (source == "auto" and self.cfg.can.interface == "socketcan")):
+            self.master.start_kernel_sync(self.cfg.cycle_s)
         self._thread = threading.Thread(target=self.loop.run, kwargs={"realtime": realtime}, name="rt-loop")
         self._thread.start()
         with self.loop.lock:
             self.loop._set_state("ENABLING")
         self.master.enable()
-        self._wait(lambda: self.loop.state == "IDLE", 2.0, "the axes to hold position after enabling")
+        self._wait(
+            lambda: self.loop.state in ("IDLE", "FAULT"),
+            5 * self.cfg.gateway.enable_timeout_s,
+            "the axes to hold position after enabling",
+        )
+        if self.loop.state == "FAULT":
+            raise MasterError(f"enable: {self.loop.fault.message}")
 
     def deactivate(self) -> None:
         """Controlled stop of any motion, disable every drive, stop the loop."""
@@ -107,11 +122,14 @@ class Gateway:
             loop.abort()
         try:
             self._wait(lambda: loop.playback is None or loop.playback.stopped, 30.0, "the controlled stop")
+            with loop.lock:
+                loop._set_state("DISABLED", reason="deactivate")  # drives leaving ENABLED is no fault now
             self.master.disable()
         except (MasterError, TimeoutError) as exc:
             log.error("deactivate", extra={"fields": {"error": str(exc)}})
         loop.stop()
         self._thread.join(timeout=5.0)
+        self.master.stop_kernel_sync()
         self._thread = None
         loop.event("deactivated")
 

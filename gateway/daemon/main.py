@@ -89,7 +89,14 @@ def run_daemon(cfg: CellConfig, stop: threading.Event | None = None, sim_drives:
         session = open_session(cfg, hub=True)
         service = ZenohService(gateway, session)
         log.info(
-            "ready", extra={"fields": {"state": gateway.loop.state, "scheduling": gateway.loop.scheduling}}
+            "ready",
+            extra={
+                "fields": {
+                    "state": gateway.loop.state,
+                    "scheduling": gateway.loop.scheduling,
+                    "sync": gateway.sync_source,
+                }
+            },
         )
         while not stop.wait(0.5):
             pass

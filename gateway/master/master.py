@@ -124,6 +124,10 @@ class Master:
         self._feedback = threading.Condition()
         self._heartbeat_task = None
         self._sync_msg = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
+        self._sync_task = None
+        self._sync_cond = threading.Condition()
+        self.kernel_sync = False
+        self.last_sync_ns = 0
 
     # -- lifecycle ---------------------------------------------------------------------------
     def open(self) -> Master:
@@ -146,6 +150,7 @@ class Master:
 
     def close(self) -> None:
         """Stop the gateway heartbeat and disconnect (the bus is shut down only if we opened it)."""
+        self.stop_kernel_sync()
         if self._heartbeat_task is not None:
             self._heartbeat_task.stop()
             self._heartbeat_task = None
@@ -270,6 +275,30 @@ class Master:
                 if data != link.control_sent:
                     link.control_pdo.transmit()
                     link.control_sent = data
+
+    def start_kernel_sync(self, period_s: float) -> None:
+        """Kernel-timed SYNC: socketcan's broadcast manager sends it every period (python-can
+        send_periodic); the loop follows the SYNCs it receives back (CAN loopback)."""
+        self.network.subscribe(0x80, self._on_sync)
+        self._sync_task = self._bus.send_periodic(self._sync_msg, period_s)
+        self.kernel_sync = True
+
+    def stop_kernel_sync(self) -> None:
+        if self._sync_task is not None:
+            self._sync_task.stop()
+            self._sync_task = None
+            self.network.unsubscribe(0x80, self._on_sync)
+
+    def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        with self._sync_cond:
+            self.last_sync_ns = time.monotonic_ns()
+            self.sync_count += 1
+            self._sync_cond.notify_all()
+
+    def wait_sync(self, after: int, timeout_s: float) -> bool:
+        """Block until a SYNC after number `after` has been seen (kernel-timed SYNC only)."""
+        with self._sync_cond:
+            return self._sync_cond.wait_for(lambda: self.sync_count > after, timeout_s)
 
     def sync(self) -> None:
         """Produce one SYNC (a prebuilt frame)."""

@@ -135,6 +135,7 @@ class RtLoop:
         self.t0_ns: int | None = None
         self.scheduling = ""
         self._stop = threading.Event()
+        self._last_sync_ns: int | None = None
         self._settle_cycles = 0
         self._stop_recorded = False
 
@@ -221,23 +222,34 @@ class RtLoop:
                 # else: keep the last good target on this axis; the fault below stops the rest
             self._advance_job()
         # 4. RPDOs, before the SYNC ----------------------------------------------------------------
+        synced = master.sync_count
         self._hist[(master.sync_count + 1) % _HIST] = list(cmd)
         master.write_targets(cmd)
         written = clock.now_ns()
-        late = written > deadline
-        clock.sleep_until(deadline)
-        # 5. SYNC ---------------------------------------------------------------------------------
-        sent = clock.now_ns()  # the frame is handed to the bus now
-        master.sync()
-        clock.release()
+        if master.kernel_sync:
+            # 5. SYNC from the kernel (socketcan BCM): the cycle follows it; late if one passed already
+            late = master.sync_count != synced
+            master.wait_sync(synced, 4 * self.period_ns / 1e9)
+            sent = master.last_sync_ns
+            deadline = (self._last_sync_ns or sent - self.period_ns) + self.period_ns
+            self._last_sync_ns = sent
+            gap = master.sync_count - synced - 1
+            if gap > 0:
+                self.stats.missed += gap
+        else:
+            late = written > deadline
+            clock.sleep_until(deadline)
+            # 5. SYNC, produced here at the deadline -------------------------------------------
+            sent = clock.now_ns()  # the frame is handed to the bus now
+            master.sync()
+            clock.release()
         # 6. feedback --------------------------------------------------------------------------
         if clock.stepped:
             master.wait_feedback(self.feedback_wait_s)
         for i, link in enumerate(links):
             self.actual_q[i] = link.actual / self.cpu[i]
-            applied = self._hist[(link.feedback_sync - 1) % _HIST][
-                i
-            ]  # a TPDO samples at its SYNC: the previous target
+            # a TPDO samples at its SYNC: the response to the previous SYNC's target
+            applied = self._hist[(link.feedback_sync - 1) % _HIST][i]
             self.ferr[i] = (applied - link.actual) / self.cpu[i]
         # 7. supervision ---------------------------------------------------------------------------
         stats = self.stats
@@ -258,6 +270,8 @@ class RtLoop:
         # statistics, record, next deadline ------------------------------------------------------
         end = clock.now_ns()
         nxt = deadline + self.period_ns
+        if master.kernel_sync:
+            end = min(end, nxt)  # the kernel keeps time: lateness shows as `late`, not as an overrun
         if late:
             stats.late += 1
         if end > nxt:

@@ -1,0 +1,205 @@
+"""The gateway daemon and the simulated drives as separate processes on a real vcan0 (inside UML).
+
+`cellgate run` (the daemon) and `cellgate drives` talk SocketCAN on vcan0 at the harness's relaxed
+cycle; the tests command the daemon over Zenoh (the CLI and a client session) and check the bus
+from a `candump -L` capture. Timeouts are relaxed for UML's single virtual CPU (timer hiccups of
+100-200 ms occur there): heartbeat timeout 600 ms, drives' SYNC loss after 50 periods.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import yaml
+
+from gateway.config import AXIS_NAMES, PROJECT_CONFIG_DIR, load_config
+from gateway.daemon.client import DaemonClient
+from gateway.record import latest_record, read_record
+
+from .harness import CYCLE_MS, REPO, DrivesProcess
+
+pytestmark = pytest.mark.vcan
+
+HEARTBEAT_TIMEOUT_MS = 600.0
+PATH_ROWS = 100  # the first 1000 mm of the standard path (about 20 s), plus the approach
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def cell(tmp_path):
+    """(config path, short path file, drives process, client) with the daemon ready on vcan0."""
+    data = yaml.safe_load((PROJECT_CONFIG_DIR / "cell.yaml").read_text())
+    data.update(cycle_ms=CYCLE_MS)
+    data["can"] = {"interface": "socketcan", "channel": "vcan0", "bitrate": 1000000}
+    data["zenoh"]["endpoint"] = f"tcp/127.0.0.1:{_free_port()}"
+    # UML has no POSIX shared memory for Zenoh's shm transport: plain TCP on loopback.
+    (tmp_path / "zenoh.json5").write_text("{transport: {shared_memory: {enabled: false}}}\n")
+    data["zenoh"]["config_file"] = str(tmp_path / "zenoh.json5")
+    data["trajectory"]["path"] = str(PROJECT_CONFIG_DIR / "standard_path.csv")
+    data["drives"] = {"eds": str(PROJECT_CONFIG_DIR / "drive.eds"), "sync_loss_periods": 50}
+    data["gateway"] = {
+        "record_dir": str(tmp_path / "runs"),
+        "heartbeat_timeout_ms": HEARTBEAT_TIMEOUT_MS,
+        "feedback_loss_cycles": 50,
+        "boot_timeout_s": 30.0,
+        "sdo_timeout_s": 2.0,
+        "enable_timeout_s": 3.0,
+        "overrun_limit": 50,
+    }
+    cfg_path = tmp_path / "cell.yaml"
+    cfg_path.write_text(yaml.safe_dump(data))
+    lines = [ln for ln in (PROJECT_CONFIG_DIR / "standard_path.csv").read_text().splitlines() if ln.strip()]
+    body = [ln for ln in lines if not ln.startswith("#")]
+    short = tmp_path / "short_path.csv"
+    short.write_text("\n".join(body[: PATH_ROWS + 2]) + "\n")  # header + rows
+
+    drives = DrivesProcess([], log=tmp_path / "drives.err", config=str(cfg_path)).start()
+    log = (tmp_path / "daemon.err").open("w+")
+    daemon = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli.main", "run", "--config", str(cfg_path)], cwd=REPO, stderr=log
+    )
+    deadline = time.monotonic() + 90
+    while '"msg": "ready"' not in (tmp_path / "daemon.err").read_text():
+        assert daemon.poll() is None, (tmp_path / "daemon.err").read_text()[-3000:]
+        assert time.monotonic() < deadline, "daemon not ready"
+        time.sleep(0.2)
+    client = DaemonClient(load_config(cfg_path))
+    yield cfg_path, short, drives, client
+    client.close()
+    daemon.terminate()
+    try:
+        assert daemon.wait(timeout=30) == 0, "the daemon did not exit cleanly on SIGTERM"
+    finally:
+        if daemon.poll() is None:
+            daemon.kill()
+        drives.stop()
+        log.close()
+
+
+def _wait_status(client, predicate, timeout: float = 120.0):
+    deadline = time.monotonic() + timeout
+    while True:
+        status = client.next_status(timeout=10)
+        if predicate(status):
+            return status
+        assert time.monotonic() < deadline, (
+            f"timed out; last status state {status.state}, fault {status.fault}"
+        )
+
+
+def _plan_end(cfg_path, short):
+    from gateway.trajectory import plan_path, read_path
+
+    return plan_path(load_config(cfg_path), path_B=read_path(short)).q[-1]
+
+
+def _check_end(cfg_path, short, status) -> None:
+    cfg = load_config(cfg_path)
+    end = _plan_end(cfg_path, short)
+    tol = [cfg.gateway.end_tolerance * cfg.axes[n].following_error_window for n in AXIS_NAMES]
+    for i, name in enumerate(AXIS_NAMES):
+        assert abs(status.axes[name].actual - end[i]) <= tol[i], f"{name} ends off the plan end"
+
+
+def test_job_streams_sync_and_every_rpdo_every_cycle(candump, cell):
+    cfg_path, short, _, client = cell
+    cfg = load_config(cfg_path)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tools.cli.main",
+            "job",
+            "start",
+            "--path",
+            str(short),
+            "--wait",
+            "--json",
+            "--config",
+            str(cfg_path),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["final"]["state"] == "completed"
+    _check_end(cfg_path, short, client.next_status())
+
+    frames = candump.frames()
+    syncs = [i for i, f in enumerate(frames) if f.can_id == 0x080]
+    assert len(syncs) > 500
+    rpdos = {0x200 + cfg.axes[n].node_id for n in AXIS_NAMES}
+    for a, b in itertools.pairwise(syncs[10:]):  # every cycle: one RPDO per node between two SYNCs
+        between = sorted(f.can_id for f in frames[a + 1 : b] if 0x201 <= f.can_id <= 0x27F)
+        assert between == sorted(rpdos), f"cycle at t={frames[b].t:.4f}: RPDOs {between}"
+
+    _, rows, _ = read_record(latest_record(cfg.resolve(cfg.gateway.record_dir)))
+    q = rows["cmd"] / np.array([cfg.axes[n].counts_per_unit for n in AXIS_NAMES])
+    assert (q >= [cfg.axes[n].min for n in AXIS_NAMES]).all() and (
+        q <= [cfg.axes[n].max for n in AXIS_NAMES]
+    ).all()
+
+
+def test_silenced_drive_stops_all_axes_and_resume_after_reset_completes(candump, cell):
+    cfg_path, short, drives, client = cell
+    client.command("start", path=str(short))
+    _wait_status(client, lambda s: s.state == "RUNNING" and (s.job.index or 0) > 200)
+    drives.control("silence C on")
+    status = _wait_status(client, lambda s: s.state == "FAULT", timeout=30)
+    assert status.fault.axis == "C" and status.fault.kind in ("heartbeat", "feedback"), status.fault
+    frames = candump.frames()
+    last_c = max(f.t for f in frames if f.can_id in (0x185, 0x705))
+    fault_t = _fault_wall_time(cfg_path)
+    budget = (HEARTBEAT_TIMEOUT_MS + 2 * CYCLE_MS) / 1000.0
+    assert fault_t - last_c <= budget + 0.25, f"stop began {fault_t - last_c:.3f} s after node 5 fell silent"
+    _wait_status(client, lambda s: s.job.state == "faulted" and s.job.paused_at is not None, timeout=30)
+    drives.control("silence C off")
+    assert client.command("reset")["state"] == "PAUSED"
+    client.command("resume")
+    status = _wait_status(client, lambda s: s.job.state in ("completed", "aborted", "faulted"), timeout=240)
+    assert status.job.state == "completed"
+    _check_end(cfg_path, short, status)
+
+
+def test_emcy_stops_job_with_cause_and_resume_after_reset_completes(cell):
+    cfg_path, short, drives, client = cell
+    client.command("start", path=str(short))
+    _wait_status(client, lambda s: s.state == "RUNNING" and (s.job.index or 0) > 200)
+    drives.control("fault B1 0x8611")
+    status = _wait_status(client, lambda s: s.state == "FAULT", timeout=30)
+    assert status.fault.axis == "B1" and status.fault.kind in ("emcy", "drive_fault")
+    assert "0x8611" in status.fault.message or "FAULT" in status.fault.message
+    _wait_status(client, lambda s: s.job.paused_at is not None, timeout=30)
+    result = client.command("reset")
+    assert result["state"] == "PAUSED" and "B1" in result["re_enabled"]
+    client.command("resume")
+    status = _wait_status(client, lambda s: s.job.state in ("completed", "aborted", "faulted"), timeout=240)
+    assert status.job.state == "completed"
+    _check_end(cfg_path, short, status)
+
+
+def _fault_wall_time(cfg_path) -> float:
+    cfg = load_config(cfg_path)
+    record = latest_record(cfg.resolve(cfg.gateway.record_dir))
+    deadline = time.monotonic() + 5
+    while True:
+        _, _, events = read_record(record)
+        faults = [e["wall"] for e in events if e["kind"] == "state" and e["new"] == "FAULT"]
+        if faults:
+            return faults[0]
+        assert time.monotonic() < deadline, "no FAULT event in the run record"
+        time.sleep(0.2)
