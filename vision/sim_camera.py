@@ -37,7 +37,11 @@ class CameraSimulator:
     def publish(self, pose_B: Sequence[float], stamp: float | None = None) -> int:
         """Render the target at pose [x, y, z, roll, pitch, yaw] (frame B) and publish it; its seq."""
         stamp = time.time() if stamp is None else stamp
-        img = render_frame(self.cfg, pose_B, self.rng, self.effects)
+        return self.publish_image(render_frame(self.cfg, pose_B, self.rng, self.effects), stamp)
+
+    def publish_image(self, img: np.ndarray, stamp: float | None = None) -> int:
+        """Publish an already rendered (or recorded) 8-bit frame; its seq."""
+        stamp = time.time() if stamp is None else stamp
         payload, meta = encode_frame(img, stamp, self.seq, self.cfg.camera.encoding)
         self.publisher.put(payload, attachment=meta)
         self.seq += 1

@@ -142,3 +142,16 @@ def test_invalid_images_give_invalid_results_with_reason(cfg, meter, make, reaso
 def test_measured_normal_faces_the_camera(cfg, meter, images):
     r = meter.measure(images["2m_tilted"])
     assert (R_CB @ rotation_from_rpy(0.0, *r.rpy_deg[1:])[:, 0])[2] < 0
+
+
+def test_lens_distortion_is_modelled(cfg):
+    """With distortion in the config the pose is right; ignoring it the tilt is degrees off."""
+    from gateway.config import load_config
+
+    dcfg = load_config(overrides={"camera": {"distortion": [-0.08, 0.02, 5e-4, -3e-4, 0.0]}})
+    pose = [2500.0, 150.0, -100.0, 0.0, 2.0, -1.0]  # off-axis, where distortion matters
+    img = render_frame(dcfg, pose, np.random.default_rng(1), Effects())
+    err = errors(PoseMeter.from_config(dcfg).measure(img), pose)
+    assert err["lateral_mm"] < 0.05 and err["tilt_deg"] < 0.1, err
+    naive = errors(PoseMeter.from_config(cfg).measure(img), pose)
+    assert naive["tilt_deg"] > 0.3

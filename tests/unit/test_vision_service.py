@@ -95,6 +95,39 @@ def test_service_publishes_poses_with_the_frame_stamp_and_seq():
     assert got[0].stage == "lowrank" and any(m.stage == "track" for m in got[1:])
 
 
+def test_service_says_when_it_falls_behind():
+    """Frames arriving faster than they are measured: only the newest is kept, the skipped ones are
+    counted and the next pose says behind."""
+    cfg = load_config(overrides={"zenoh": {"endpoint": f"tcp/127.0.0.1:{free_port()}"}})
+    keys = KeySpace(cfg.cell_id)
+    got: list[VisionPose] = []
+    stop = threading.Event()
+    with open_session(cfg, hub=True) as hub:
+        hub.declare_subscriber(
+            keys.vision_pose, lambda s: got.append(decode(VisionPose, s.payload.to_bytes()))
+        )
+        service = VisionService(cfg)
+        worker = threading.Thread(target=service.serve, args=(stop,), daemon=True)
+        worker.start()
+        sim = CameraSimulator(cfg)
+        try:
+            deadline = time.monotonic() + 20.0
+            img = render_frame(cfg, [2000.0, 0.0, 0.0, 0.0, 0.5, 0.5], np.random.default_rng(0))
+            while not any(m.behind for m in got) and time.monotonic() < deadline:
+                for _ in range(4):  # a burst: much faster than a full solve
+                    sim.publish_image(img)
+                time.sleep(0.5)
+        finally:
+            sim.close()
+            stop.set()
+            worker.join(5.0)
+    late = [m for m in got if m.behind]
+    assert late, "no pose message reported falling behind"
+    assert late[0].dropped >= 1 and service.dropped >= late[0].dropped
+    seqs = [m.seq for m in got]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+
+
 def test_directory_source_stamps_and_skips_unreadable(cfg, tmp_path):
     import cv2
 
