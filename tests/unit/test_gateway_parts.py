@@ -1,0 +1,153 @@
+"""Pure parts of the gateway: bus budget, run record, playback ramps, request parsing, candump decoding."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from gateway.busload import BusLoadError, bus_load, check_bus_load, frame_bits
+from gateway.config import AXIS_NAMES, load_config
+from gateway.daemon.service import parse_request
+from gateway.kinematics import PosePlatform
+from gateway.master.layout import LAYOUTS
+from gateway.messaging import MessageError
+from gateway.record import CYCLE_DTYPE, RunRecord, read_record
+from gateway.rt.motion import Playback, joint_move, stop_cycles
+from tools.cli.commands.candump import Decoder, read_log
+
+
+def test_frame_bits_match_the_brief():
+    assert frame_bits(0) == (47, 55)
+    assert frame_bits(6) == (95, 115)
+    assert frame_bits(8) == (111, 135)
+    with pytest.raises(ValueError):
+        frame_bits(9)
+
+
+@given(st.integers(0, 8))
+def test_stuffing_never_below_nominal(n):
+    nominal, worst = frame_bits(n)
+    assert nominal == 47 + 8 * n and worst == nominal + (34 + 8 * n - 1) // 4
+
+
+def test_five_axes_at_2ms_fit_and_1ms_is_refused_with_the_arithmetic(cfg):
+    load = check_bus_load(cfg)
+    assert (load.nominal_bits, load.worst_bits) == (997, 1205)
+    assert load.worst_share == pytest.approx(0.6025)
+    with pytest.raises(BusLoadError) as err:
+        check_bus_load(load_config(overrides={"cycle_ms": 1.0}))
+    msg = str(err.value)
+    assert "120.5%" in msg and "1205 bits" in msg and "cycle_ms must be >= 1.506" in msg and "lean" in msg
+
+
+def test_lean_layout_needs_less_bus_time():
+    standard = bus_load(LAYOUTS["standard"], 5, 1.0, 1_000_000)
+    lean = bus_load(LAYOUTS["lean"], 5, 1.0, 1_000_000)
+    assert lean.worst_bits == 55 + 10 * 95 < standard.worst_bits
+    assert lean.min_cycle_ms(0.8) == pytest.approx(1.25625)
+
+
+def test_run_record_round_trip_and_crash_tolerance(cfg, tmp_path):
+    rec = RunRecord(cfg, tmp_path)
+    for k in range(10):
+        row = rec.row()
+        row["cycle"] = k
+        row["cmd"] = [k, 2 * k, 0, 0, -k]
+        rec.commit()
+    rec.event("state", old="IDLE", new="RUNNING")
+    rec.close()
+    with open(rec.path / "cycles.bin", "ab") as f:
+        f.write(b"\x01\x02\x03")  # a row cut short by a crash
+    with open(rec.path / "events.jsonl", "a") as f:
+        f.write('{"t": 1, "kind": "cut')
+    header, rows, events = read_record(rec.path)
+    assert header["axes"] == list(AXIS_NAMES) and rows.dtype == CYCLE_DTYPE
+    assert rows["cycle"].tolist() == list(range(10)) and rows["cmd"][3].tolist() == [3, 6, 0, 0, -3]
+    assert [e["kind"] for e in events] == ["state"]
+
+
+def _plan(cfg, n=400):
+    platform = PosePlatform.from_config(cfg)
+    return joint_move(platform, cfg, [0.0, 0.0, 0.0, 0.0, 0.0], [20.0, 5.0, 10.0, 8.0, 0.5]), n
+
+
+def test_pause_ramp_stops_on_the_path_without_a_step(cfg):
+    plan, _ = _plan(cfg)
+    pb = Playback(plan, cfg.cycle_s)
+    for _ in range(len(plan.q) // 3):
+        pb.advance()
+    n = stop_cycles(pb.velocity(), [cfg.axes[a].amax for a in AXIS_NAMES], cfg.cycle_s, 0.0)
+    pb.ramp_to(0.0, n)
+    qs = [pb.advance()[0] for _ in range(n + 5)]
+    assert pb.stopped and not pb.done
+    dq = np.diff(np.array(qs), axis=0)
+    vmax = np.array([cfg.axes[a].vmax for a in AXIS_NAMES]) * cfg.cycle_s
+    assert (np.abs(dq) <= vmax + 1e-12).all()
+    assert np.allclose(dq[-3:], 0.0)
+    # the held point is on the plan between two of its samples
+    i = int(pb.u)
+    lo, hi = np.minimum(plan.q[i], plan.q[i + 1]), np.maximum(plan.q[i], plan.q[i + 1])
+    assert ((qs[-1] >= lo - 1e-9) & (qs[-1] <= hi + 1e-9)).all()
+
+
+def test_joint_move_respects_axis_limits(cfg):
+    plan, _ = _plan(cfg)
+    v = np.abs(np.diff(plan.q, axis=0)) / cfg.cycle_s
+    assert (v <= np.array([cfg.axes[a].vmax for a in AXIS_NAMES]) * 1.001).all()
+    assert np.allclose(plan.q[-1], [20.0, 5.0, 10.0, 8.0, 0.5])
+
+
+@pytest.mark.parametrize(
+    ("verb", "payload", "message"),
+    [
+        ("move", b'{"pose": [1, 2, 3]}', "pose"),
+        ("move", b'{"pose": [1, 2, 3, 4, NaN]}', "pose.4"),
+        ("start", b'{"path": 5}', "path"),
+        ("pause", b'{"force": true}', "force: unknown key"),
+        ("pause", b"[1]", "must be a JSON object"),
+        ("pause", b"\xff", "not JSON"),
+    ],
+)
+def test_bad_requests_are_one_line_errors(verb, payload, message):
+    with pytest.raises(MessageError, match=message) as err:
+        parse_request(verb, payload)
+    assert "\n" not in str(err.value)
+
+
+def test_empty_payload_means_no_arguments():
+    assert parse_request("pause", b"").stamp is None
+    assert parse_request("move", b'{"pose": [1, 2, 3, 4, 5]}').pose == [1, 2, 3, 4, 5]
+
+
+def test_candump_decodes_canopen_by_the_eds(cfg, tmp_path):
+    log = tmp_path / "dump.log"
+    log.write_text(
+        "(1.000000) vcan0 000#8203\n(1.000100) vcan0 703#00\n(1.000200) vcan0 603#2F60600008000000\n"
+        "(1.000300) vcan0 201#0F0000100000\n(1.000400) vcan0 080#\n(1.000500) vcan0 181#371600100000\n"
+        "(1.000600) vcan0 083#1186110000000000\n(1.000700) vcan0 705#05\n"
+    )
+    dec = Decoder(cfg)
+    out = [dec.decode(i, d) for _, _, i, d in read_log(str(log))]
+    assert out[0] == {"type": "NMT", "command": "reset communication", "target": 3}
+    assert out[1]["type"] == "boot-up" and out[1]["axis"] == "B1"
+    assert out[2]["object"] == "0x6060:00 Modes of operation" and out[2]["value"] == 8
+    assert out[3]["fields"] == {"Controlword": 15, "Target position": 4096}
+    assert out[4] == {"type": "SYNC"}
+    assert out[5]["fields"] == {"Statusword": 0x1637, "Position actual value": 4096}
+    assert out[6]["code"] == "0x8611" and out[6]["meaning"] == "following error"
+    assert out[7]["state"] == "OPERATIONAL" and out[7]["axis"] == "C"
+    json.dumps(out)
+
+
+def test_secure_config_loads_with_access_control():
+    from gateway.messaging.session import zenoh_config
+
+    cfg = load_config(load_config().base_dir / "cell-secure.yaml")
+    assert cfg.zenoh.config_file == "zenoh-secure.json5"
+    zenoh_config(cfg, hub=True)  # the JSON5 parses as a Zenoh config
+    assert math.isclose(cfg.cycle_ms, 2.0)
