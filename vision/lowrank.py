@@ -77,6 +77,7 @@ class Unfolding:
         self.band = np.concatenate(band)
         self.phi = np.linspace(0, 2 * np.pi, n_angles, endpoint=False)
         self.R, self.PHI = np.meshgrid(self.rho, self.phi)
+        self.masked_fraction = 0.0  # share of samples set aside by the last normalize()
 
     def normalize(self, D: np.ndarray, J: np.ndarray | None = None):
         """Scale each row's segment of each band to run from 0 to 1 between its own end levels.
@@ -88,6 +89,7 @@ class Unfolding:
         profile and given no weight (zero Jacobian)."""
         D = D.copy()
         J = None if J is None else J.copy()
+        masked = 0
         for k in np.unique(self.band):
             cols = np.flatnonzero(self.band == k)
             lo = D[:, cols[:2]].mean(axis=1, keepdims=True)
@@ -106,6 +108,8 @@ class Unfolding:
             if J is not None:
                 J[:, cols] /= span[..., None]
                 J[np.ix_(bad, cols)] = 0.0
+            masked += int(bad.sum()) * cols.size
+        self.masked_fraction = masked / D.size
         return D, J
 
     def pixels(self, plane: PlanePose, cam: Camera) -> np.ndarray:
@@ -223,7 +227,7 @@ def refine(
         it += 1
         # Coarse to fine: the first, largest step on half the angles, then the full sampling.
         angles = n_angles // 2 if it == 1 and max_outer > 1 else n_angles
-        D, J, inside, _ = _unfold(img, plane, target, cam, angles)
+        D, J, inside, grid = _unfold(img, plane, target, cam, angles)
         # TILT's normalization (D / ||D||_F, and its Jacobian) so shrinking contrast is no solution.
         nD = np.linalg.norm(D)
         Dn = D / nD
@@ -238,6 +242,8 @@ def refine(
             break
     plane = _depth_from_profile(img, plane, target, cam, max(n_angles // 4, 64))
     resid, sparse = rank_one_residual(D)
+    # Segments without the ring's contrast (occluded, or the pose is wrong) count as outliers.
+    sparse = min(1.0, sparse + grid.masked_fraction)
     return LowRankResult(plane, it, step < tol_px, step, resid, sparse, inside)
 
 
@@ -285,7 +291,7 @@ def track(
         dq = np.linalg.lstsq(Jp * w[:, None], -r * w, rcond=None)[0]
         after = np.abs(r + Jp @ dq)
         outlier = after > 0.25
-        sparse = float(np.mean(outlier))
+        sparse = min(1.0, float(np.mean(outlier)) + grid.masked_fraction)
         resid = float(np.sqrt(np.mean(after[~outlier] ** 2))) if not outlier.all() else 1.0
         plane = _scaled(perturbed(plane, dq / _param_scale(target, cam, plane), cam), f)
         step = float(np.max(np.abs(dq)))

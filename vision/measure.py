@@ -70,6 +70,7 @@ class PoseMeter:
         self.n_angles = n_angles
         self.track_angles = track_angles
         self.last: PlanePose | None = None
+        self.velocity: np.ndarray | None = None  # centre motion per tracked frame, camera frame (mm)
 
     @classmethod
     def from_config(cls, cfg: CellConfig) -> PoseMeter:
@@ -114,6 +115,7 @@ class PoseMeter:
     def measure(self, img: Any, refine_stage: bool = True) -> PoseResult:
         """Full solve: stage 1 (ellipses, conic pose) then stage 2 (low-rank refinement)."""
         t0 = time.perf_counter()
+        self.velocity = None
         why = self.check_image(img)
         if why:
             return invalid(why)
@@ -174,7 +176,12 @@ class PoseMeter:
         if why:
             return invalid(why)
         try:
-            lr = track(img, self.last, self.target, self.camera, n_angles=self.track_angles)
+            # Constant-velocity prediction: the tracker's basin is a few pixels, a fast axis moves
+            # the target that far between frames.
+            start = self.last
+            if self.velocity is not None:
+                start = PlanePose(start.X0 + self.velocity, start.n, start.e1, start.e2)
+            lr = track(img, start, self.target, self.camera, n_angles=self.track_angles)
         except ValueError:
             lr = None
         dt = 1e3 * (time.perf_counter() - t0)
@@ -184,9 +191,13 @@ class PoseMeter:
             or lr.sparse_fraction > MAX_SPARSE
             or not self._plate_inside(lr.plane)
         ):
+            previous = self.last
             result = self.measure(img)
             result.details["track_lost"] = True
+            if result.valid and result.plane is not None:
+                self.velocity = result.plane.X0 - previous.X0
             return result
+        self.velocity = lr.plane.X0 - self.last.X0
         self.last = lr.plane
         return self._result(
             lr.plane,

@@ -155,3 +155,21 @@ def test_lens_distortion_is_modelled(cfg):
     assert err["lateral_mm"] < 0.05 and err["tilt_deg"] < 0.1, err
     naive = errors(PoseMeter.from_config(cfg).measure(img), pose)
     assert naive["tilt_deg"] > 0.3
+
+
+def test_fast_lateral_motion_recovers_by_full_solve_then_prediction(cfg):
+    """3.6 mm per frame at 2 m is beyond the tracker's few-pixel basin: the first jump is caught (full
+    solve, `track_lost`), then constant-velocity prediction keeps the tracker on the target."""
+    meter = PoseMeter.from_config(cfg)
+    rng = np.random.default_rng(2)
+    pose = np.array([2000.0, 0.0, 0.0, 0.0, 1.0, 1.0])
+    meter.measure(render_frame(cfg, pose, rng, Effects()))
+    stages = []
+    for _ in range(3):
+        pose = np.add(pose, [6.0, 3.0, -2.0, 0.0, 0.02, 0.0])
+        r = meter.track(render_frame(cfg, pose, rng, Effects()))
+        stages.append((r.stage, bool(r.details.get("track_lost"))))
+        err = errors(r, pose)  # never a wrong pose reported as valid
+        assert err["lateral_mm"] < 0.05 and err["tilt_deg"] < 0.15, err
+    assert stages[0] == ("lowrank", True)
+    assert stages[1:] == [("track", False), ("track", False)]
