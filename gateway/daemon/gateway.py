@@ -49,10 +49,10 @@ class MotionInterface:
         """Target pose in frame A [x, y, z mm, pitch, yaw deg] from the axes' actual positions."""
         return self._gw.platform.forward(np.array(self._gw.loop.current_q()))
 
-    def move_to(self, pose, timeout: float = 60.0) -> np.ndarray:
+    def move_to(self, pose, timeout_s: float = 60.0) -> np.ndarray:
         """Plan a point-to-point move to `pose`, stream it, wait until it ends; returns the pose reached."""
         self._gw.move(pose)
-        self._gw.wait_idle(timeout)
+        self._gw.wait_idle(timeout_s)
         return self.current_pose()
 
 
@@ -77,7 +77,9 @@ class Gateway:
         self._thread: threading.Thread | None = None
         self._cmd = threading.Lock()
         self._job_ids = itertools.count(1)
-        self.corrections = {"applied": 0, "rejected": 0, "last_reason": None}
+        self.corrections = {"applied": 0, "rejected": 0, "invalid": 0, "skipped": 0, "last_reason": None}
+        self.session = None
+        """The daemon's Zenoh session (set by run_daemon), for commands that need measurements."""
 
     # -- lifecycle ---------------------------------------------------------------------------
     def configure(self) -> None:
@@ -193,12 +195,25 @@ class Gateway:
         return self.reset()
 
     def _cmd_align(self, request) -> dict:
-        try:
-            from gateway import align
-        except ImportError:
-            raise CommandError("align: the alignment routine (gateway.align) is not installed") from None
+        """Laser alignment (gateway.align) through this gateway's MotionInterface."""
+        from gateway.align import ToolFrame, ZenohNormals, align
+        from gateway.messaging import KeySpace
+
         self.loop._require("align", "IDLE")
-        return align.run(self.cfg, self.motion, timeout_s=request.timeout_s)
+        if self.session is None:
+            raise CommandError("align needs the daemon's Zenoh session (laser normals)")
+        normals = ZenohNormals(self.session, KeySpace(self.cfg.cell_id))
+        try:
+            result = align(
+                self.motion,
+                normals,
+                self.platform,
+                ToolFrame.from_config(self.cfg.laser),
+                timeout_s=request.timeout_s or 10.0,
+            )
+        finally:
+            normals.close()
+        return result.to_json()
 
     # -- command bodies ----------------------------------------------------------------------
     def move(self, pose):
@@ -216,7 +231,7 @@ class Gateway:
             from gateway.trajectory import plan_move
         except ImportError:
             return joint_move(self.platform, self.cfg, q_start, self.platform.inverse(pose_goal))
-        return plan_move(self.platform, q_start, pose_goal)
+        return plan_move(self.cfg, q_start, pose_goal)
 
     def reset(self) -> dict:
         """Clear a fault: recover lost nodes (boot, configure, start), fault-reset and enable the drives."""

@@ -18,6 +18,7 @@ import time
 from gateway.config import CellConfig
 from gateway.messaging import open_session
 
+from .corrections import CorrectionWorker
 from .gateway import Gateway
 from .service import ZenohService
 
@@ -72,7 +73,7 @@ def run_daemon(cfg: CellConfig, stop: threading.Event | None = None, sim_drives:
             raise ValueError(f"--sim-drives needs can.interface virtual, not {cfg.can.interface}")
         drives = DriveSet(cfg, can.Bus(interface="virtual", channel=cfg.can.channel)).start()
     gateway = Gateway(cfg)
-    service = session = None
+    service = session = corrections = None
     try:
         log.info(
             "starting",
@@ -87,7 +88,9 @@ def run_daemon(cfg: CellConfig, stop: threading.Event | None = None, sim_drives:
         gateway.configure()
         gateway.activate()
         session = open_session(cfg, hub=True)
+        gateway.session = session
         service = ZenohService(gateway, session)
+        corrections = CorrectionWorker(gateway, session)
         log.info(
             "ready",
             extra={
@@ -103,6 +106,8 @@ def run_daemon(cfg: CellConfig, stop: threading.Event | None = None, sim_drives:
         log.info("stopping", extra={"fields": {"reason": "signal"}})
         return 0
     finally:
+        if corrections is not None:
+            corrections.close()
         if service is not None:
             service.close()
         gateway.close()

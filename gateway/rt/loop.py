@@ -118,7 +118,8 @@ class RtLoop:
         self.fault: Fault | None = None
         self.job: Job | None = None
         self.playback: Playback | None = None
-        self.pending: Playback | None = None
+        self.pending: tuple | None = None
+        """(new Playback, index in the old plan, old Playback, correction) waiting for its cycle."""
         self.hold_q: list[float] = [0.0] * 5
         self.enabled = [False] * 5
         self.override: list[float | None] = [None] * 5
@@ -202,8 +203,9 @@ class RtLoop:
                 self.enabled[i] = on
             if self.state in ("DISABLED", "ENABLING") and all(self.enabled):
                 self._set_state("IDLE")
-            if self.pending is not None:  # 2. correction: the replanned plan, at a cycle boundary
-                self.playback, self.pending = self.pending, None
+            pending = self.pending  # 2. correction: the replanned rest of the plan, at a cycle boundary
+            if pending is not None and self._take_replan(*pending):
+                self.pending = None
             pb = self.playback
             if pb is not None:
                 q, self.pose = pb.advance()
@@ -287,6 +289,28 @@ class RtLoop:
         self._record(deadline, sent - deadline, end - start - (sent - written))
         self.cycle += 1
         return nxt
+
+    def _take_replan(self, new: Playback, index: int, old: Playback, correction: list[float]) -> bool:
+        """Swap in a replanned plan whose sample 0 is `old`'s sample `index`; True when done with it."""
+        if self.playback is not old or self.state != "RUNNING" or old.ramping or old.rate != 1.0:
+            return True  # the plan it was made from is gone or not streaming at full rate: drop it
+        if old.u + old.step < index:
+            return False  # not there yet: keep it for a later cycle
+        new.u = old.u - index
+        self.playback = new
+        if self.job is not None:
+            self.job.playbacks[self.job.phase] = new
+        self.correction = correction
+        return True
+
+    def offer_replan(self, old: Playback, new_plan, index: int, correction: list[float]) -> bool:
+        """Queue a replanned plan (made by a worker thread) for the cycle to swap in at `index`."""
+        new = Playback(new_plan, self.cycle_s, name=old.name)
+        with self.lock:
+            if self.playback is not old or old.u > index:
+                return False
+            self.pending = (new, index, old, correction)
+            return True
 
     def _limit_problem(self, q, ahead) -> Fault | None:
         for i in range(5):

@@ -3,7 +3,9 @@
 `cellgate run` (the daemon) and `cellgate drives` talk SocketCAN on vcan0 at the harness's relaxed
 cycle; the tests command the daemon over Zenoh (the CLI and a client session) and check the bus
 from a `candump -L` capture. Timeouts are relaxed for UML's single virtual CPU (timer hiccups of
-100-200 ms occur there): heartbeat timeout 600 ms, drives' SYNC loss after 50 periods.
+100-600 ms occur there): heartbeat timeout 1 s, drives' SYNC loss after 50 periods, following-error
+windows three times the default cell's (the drives process integrates its motors in wall time and
+lags behind when UML stalls it).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from .harness import CYCLE_MS, REPO, DrivesProcess
 
 pytestmark = pytest.mark.vcan
 
-HEARTBEAT_TIMEOUT_MS = 600.0
+HEARTBEAT_TIMEOUT_MS = 1000.0
 PATH_ROWS = 100  # the first 1000 mm of the standard path (about 20 s), plus the approach
 
 
@@ -42,6 +44,8 @@ def cell(tmp_path):
     """(config path, short path file, drives process, client) with the daemon ready on vcan0."""
     data = yaml.safe_load((PROJECT_CONFIG_DIR / "cell.yaml").read_text())
     data.update(cycle_ms=CYCLE_MS)
+    for axis in data["axes"].values():
+        axis["following_error_window"] = 3 * axis.get("following_error_window", 1.0)
     data["can"] = {"interface": "socketcan", "channel": "vcan0", "bitrate": 1000000}
     data["zenoh"]["endpoint"] = f"tcp/127.0.0.1:{_free_port()}"
     # UML has no POSIX shared memory for Zenoh's shm transport: plain TCP on loopback.

@@ -251,3 +251,26 @@ def test_limit_about_to_be_crossed_stops_before_the_drive_sees_it(cell):
     y_max_counts = cfg.axes["Y"].max * cfg.axes["Y"].counts_per_unit
     assert rows["cmd"][:, 1].max() <= y_max_counts
     assert drives["Y"].state.label == "OPERATION ENABLED"  # the drive never saw a bad target
+
+
+def test_replanned_plan_is_swapped_in_at_its_index_without_a_step(cell):
+    cfg, _, gw = cell()
+    loop = gw.loop
+    plan = line_plan(cfg, loop.current_q(), Q1, 2.0)
+    loop.start_job(Job("line", [plan], id=1))
+    wait_for(lambda: loop.playback.u > 100)
+    old = loop.playback
+    index = int(old.u) + 40
+    rest = plan.q[index:].copy()
+    rest[:, 0] += np.linspace(0.0, 0.5, len(rest))  # a correction blended in from the swap point
+    new_plan = LinePlan(cfg.cycle_s, rest, PosePlatform.from_config(cfg).forward(rest))
+    assert loop.offer_replan(old, new_plan, index, [0.5, 0, 0, 0, 0, 0])
+    wait_for(lambda: loop.playback is not old, loop=loop)
+    assert loop.correction == [0.5, 0, 0, 0, 0, 0]
+    wait_for(lambda: loop.state == "IDLE", loop=loop)
+    gw.record.flush()
+    _, rows, _ = read_record(gw.record.path)
+    x = rows["cmd"][:, 0] / cfg.axes["X"].counts_per_unit
+    assert np.abs(np.diff(x)).max() <= cfg.axes["X"].vmax * cfg.cycle_s  # no step at the swap
+    assert abs(loop.current_q()[0] - (Q1[0] + 0.5)) <= loop.end_tol[0]
+    assert not loop.offer_replan(old, new_plan, index, [0.0] * 6)  # a stale plan is refused
