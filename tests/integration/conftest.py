@@ -38,7 +38,8 @@ class UmlProxy(pytest.Item):
         self.add_marker("vcan")
 
     def runtest(self) -> None:
-        results = uml_session_results(self.config, self.config.stash[_VCAN_IDS])
+        selected = [it.inner for it in self.session.items if isinstance(it, UmlProxy)]  # after -k/-m
+        results = uml_session_results(self.config, selected)
         outcome, text = results.get(self.inner, ("missing", "the test did not run inside UML"))
         if outcome == "passed":
             return
@@ -60,14 +61,6 @@ def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config
     for i, item in enumerate(items):
         if item.get_closest_marker("vcan") is not None and not isinstance(item, UmlProxy):
             items[i] = UmlProxy.from_parent(item.parent, name=item.name, inner=item.nodeid)
-    config.stash[_VCAN_IDS] = [it.inner for it in items if isinstance(it, UmlProxy)]
-
-
-_VCAN_IDS = pytest.StashKey[list]()
-
-
-def pytest_configure(config: pytest.Config) -> None:
-    config.stash[_VCAN_IDS] = []
 
 
 # ----- fixtures (used inside UML, where vcan0 exists) --------------------------------------------

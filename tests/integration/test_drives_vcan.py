@@ -157,10 +157,13 @@ def test_csp_follows_moving_target_within_lag(drives_process, master, vcan_confi
         node.rpdo[1].transmit()
         master.sync.transmit()
         time.sleep(CYCLE_S)
-    assert node.sdo[0x6064].raw == target
-    assert node.sdo[0x606C].raw == 0 and node.sdo[0x60F4].raw == 0
-    node.sdo[0x6040].raw = 0x00  # disable voltage over SDO (no cyclic PDOs any more)
+    assert (node.tpdo[1]["Position actual value"].raw, samples[-1]) == (target, 0)
+    node.rpdo[1]["Controlword"].raw = 0x00  # disable before SYNC stops (else: loss of SYNC)
+    node.rpdo[1].transmit()
+    master.sync.transmit()
+    time.sleep(0.05)
     assert node.sdo[0x6041].raw & 0x4F == 0x40
+    assert node.sdo[0x6064].raw == target and node.sdo[0x606C].raw == 0
 
 
 def test_following_error_raises_emcy_8611_and_fault(candump, drives_process, master, vcan_config):
