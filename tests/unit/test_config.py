@@ -86,8 +86,14 @@ def test_unknown_key_in_list_item_section():
         ({"axes__Y__node_id": 1}, "axes: Y.node_id 1 is already used by axis X"),
         ({"axes__C__node_id": 200}, "axes.C.node_id: Input should be less than or equal to 127"),
         ({"kinematics__B0_mm": 1500.0}, "kinematics: B0_mm (1500.0) must be < 2 * L_mm (1400.0)"),
-        ({"kinematics__tool_offset_mm": [1, 2]}, "kinematics.tool_offset_mm: List should have at least 3 items"),
-        ({"target__ring_edges_mm": [10.0, 20.0]}, "target.ring_edges_mm: must hold an odd number of radii, got 2"),
+        (
+            {"kinematics__tool_offset_mm": [1, 2]},
+            "kinematics.tool_offset_mm: List should have at least 3 items",
+        ),
+        (
+            {"target__ring_edges_mm": [10.0, 20.0]},
+            "target.ring_edges_mm: must hold an odd number of radii, got 2",
+        ),
         ({"target__ring_edges_mm": [10.0, 30.0, 20.0]}, "target.ring_edges_mm: must be increasing"),
         ({"axes__X__max": float("nan")}, "axes.X.max: Input should be a finite number"),
         ({"can__interface": "pcan"}, "can.interface: Input should be 'virtual' or 'socketcan'"),

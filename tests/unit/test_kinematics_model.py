@@ -51,7 +51,11 @@ def test_pitch_sign_follows_eq_3_rear_up_lowers_the_front(platform):
     assert pose[3] > 0
     # T = Trans(0, 0, z) * RotY(theta) * Trans(t) with t = (1500, 0, 900) and z the mean lift.
     tx, _, tz = platform.t
-    expected = [math.cos(theta) * tx + math.sin(theta) * tz, 0.0, Z_AT_400 / 2 - math.sin(theta) * tx + math.cos(theta) * tz]
+    expected = [
+        math.cos(theta) * tx + math.sin(theta) * tz,
+        0.0,
+        Z_AT_400 / 2 - math.sin(theta) * tx + math.cos(theta) * tz,
+    ]
     np.testing.assert_allclose(pose[:3], expected, atol=1e-9)
     level = platform.forward(np.array([0.0, 0.0, 200.0, 200.0, 0.0]))
     assert pose[2] < level[2] + Z_AT_400  # the front-mounted target went down relative to a level lift
@@ -71,7 +75,9 @@ def test_yaw_is_about_the_tilted_platform_normal(platform):
 
 
 def test_home_pose_is_the_tool_offset(platform):
-    np.testing.assert_allclose(platform.forward(np.zeros(5)), [*platform.t[:2], platform.t[2], 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(
+        platform.forward(np.zeros(5)), [*platform.t[:2], platform.t[2], 0.0, 0.0], atol=1e-12
+    )
 
 
 @settings(max_examples=200, deadline=None)
@@ -113,7 +119,9 @@ def test_front_slider_domain_names_b2(platform):
 def test_beyond_slider_limit_names_axis_value_and_limit(platform):
     # 380 mm lift on both supports needs ~ 800 mm of slider travel: reachable, beyond max 600.
     pose = platform.forward(np.array([0.0, 0.0, 0.0, 0.0, 0.0]), check_limits=False) + [0, 0, 380, 0, 0]
-    with pytest.raises(AxisLimitError, match=r"^B1 = \d+\.\d+ mm is beyond its max limit 600\.0000 mm$") as err:
+    with pytest.raises(
+        AxisLimitError, match=r"^B1 = \d+\.\d+ mm is beyond its max limit 600\.0000 mm$"
+    ) as err:
         platform.inverse(pose)
     assert (err.value.axis, err.value.side, err.value.limit) == ("B1", "max", 600.0)
 

@@ -66,7 +66,9 @@ def test_jacobian_matches_finite_differences(q):
     for j in range(5):
         e = np.zeros(5)
         e[j] = h
-        num = (PLATFORM.inverse(pose + e, check_limits=False) - PLATFORM.inverse(pose - e, check_limits=False)) / (2 * h)
+        num = (
+            PLATFORM.inverse(pose + e, check_limits=False) - PLATFORM.inverse(pose - e, check_limits=False)
+        ) / (2 * h)
         np.testing.assert_allclose(jac[:, j], num, rtol=1e-5, atol=1e-6)
 
 
