@@ -46,6 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--heartbeat-ms", type=integer, metavar="MS", help="heartbeat producer period (0x1017), ms"
     )
+    p.add_argument("--sync-loss-periods", type=integer, metavar="N", help="SYNC periods missed before 0x8700")
     p.add_argument("--silence", action="append", default=[], metavar="NODE", help="start this node silenced")
     p.add_argument("--delay-tpdo", action="append", default=[], type=_node_value, metavar="NODE:MS")
     p.add_argument("--drop-tpdo", action="append", default=[], type=_node_value, metavar="NODE:N|all")
@@ -63,8 +64,9 @@ def run(args: argparse.Namespace) -> int:
         overrides["can"] = {"interface": args.bus[0], "channel": args.bus[1]}
     if args.cycle_ms is not None:
         overrides["cycle_ms"] = args.cycle_ms
-    if args.heartbeat_ms is not None:
-        overrides["drives"] = {"heartbeat_ms": args.heartbeat_ms}
+    drives_over = {"heartbeat_ms": args.heartbeat_ms, "sync_loss_periods": args.sync_loss_periods}
+    if any(v is not None for v in drives_over.values()):
+        overrides["drives"] = {k: v for k, v in drives_over.items() if v is not None}
     if overrides:
         cfg = load_config(args.config, overrides=overrides)
     commands = [f"delay {n} {v}" for n, v in args.delay_tpdo]
