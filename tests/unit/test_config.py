@@ -132,7 +132,7 @@ def test_relative_paths_resolve_against_the_config_file(tmp_path: Path):
 def test_overrides_merge_and_validate():
     cfg = load_config(overrides={"axes": {"X": {"vmax": 10.0}}})
     assert cfg.axes.X.vmax == 10.0 and cfg.axes.X.amax == RAW["axes"]["X"]["amax"]
-    with pytest.raises(ConfigError, match="axes.X.vmax"):
+    with pytest.raises(ConfigError, match=r"axes\.X\.vmax"):
         load_config(overrides={"axes": {"X": {"vmax": 0}}})
 
 

@@ -118,7 +118,7 @@ def test_front_slider_domain_names_b2(platform):
 
 def test_beyond_slider_limit_names_axis_value_and_limit(platform):
     # 380 mm lift on both supports needs ~ 800 mm of slider travel: reachable, beyond max 600.
-    pose = platform.forward(np.array([0.0, 0.0, 0.0, 0.0, 0.0]), check_limits=False) + [0, 0, 380, 0, 0]
+    pose = platform.forward(np.zeros(5)) + np.array([0.0, 0.0, 380.0, 0.0, 0.0])
     with pytest.raises(
         AxisLimitError, match=r"^B1 = \d+\.\d+ mm is beyond its max limit 600\.0000 mm$"
     ) as err:
@@ -162,17 +162,17 @@ def test_nan_and_bad_shape_never_pass(platform):
 
 
 def test_pitch_beyond_model(platform):
-    with pytest.raises(WorkspaceError, match="pitch 95.0000 deg"):
+    with pytest.raises(WorkspaceError, match=r"pitch 95\.0000 deg"):
         platform.inverse(np.array([1500.0, 0.0, 1000.0, 95.0, 0.0]))
 
 
 def test_forward_beyond_long_link(platform):
-    with pytest.raises(WorkspaceError, match="^B2 = 2500.0000 mm"):
+    with pytest.raises(WorkspaceError, match=r"^B2 = 2500\.0000 mm"):
         platform.forward(np.array([0.0, 0.0, 0.0, 2500.0, 0.0]))
 
 
 def test_forward_can_check_limits(platform):
-    with pytest.raises(AxisLimitError, match="^B2"):
+    with pytest.raises(AxisLimitError, match=r"^B2"):
         platform.forward(np.array([0.0, 0.0, 0.0, 700.0, 0.0]), check_limits=True)
 
 
