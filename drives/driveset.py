@@ -105,7 +105,7 @@ class DriveSet:
 
     def _run_clock(self) -> None:
         """Between SYNCs: watchdogs (loss of SYNC, master heartbeat) and the drives' free-running ticks."""
-        period = self.cfg.cycle_s
+        period = max(self.cfg.cycle_s, 0.005)  # watchdog resolution; SYNC itself drives the loop
         while not self._stop.wait(period):
             now = time.monotonic()
             for drive in self:
