@@ -13,6 +13,7 @@ missed) within one SYNC period (else it is late). Rates go up until a trial fail
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import subprocess
@@ -46,6 +47,13 @@ class Monitor(can.Listener):
             with self.lock:
                 self.log.append((time.perf_counter(), cid))
 
+    def sync_jitter_p99(self, period: float) -> float:
+        """p99 of |SYNC interval - period| as seen by the monitor, us."""
+        with self.lock:
+            syncs = [t for t, cid in self.log if cid == 0x80]
+        dev = sorted(abs(b - a - period) for a, b in itertools.pairwise(syncs))
+        return dev[int(0.99 * (len(dev) - 1))] * 1e6 if dev else 0.0
+
     def verdict(self, period: float) -> dict:
         """The n-th TPDO of each axis answers the n-th SYNC: missed if absent, late if a period after it."""
         with self.lock:
@@ -63,7 +71,7 @@ class Monitor(can.Listener):
 
 
 def _sync_loop(bus: can.BusABC, rate: float, seconds: float, spin: bool) -> float:
-    """SYNC to deadlines (sleep, then spin the last 200 us where clock reads are cheap); p99 lateness."""
+    """SYNC to deadlines (sleep, then spin the last 200 us); returns the p99 lateness, us."""
     period, sync = 1.0 / rate, can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
     start = time.perf_counter()
     late = []
@@ -87,7 +95,15 @@ def _trial(make_bus, rate: float, seconds: float, tpdo_ids: set[int], spin: bool
     try:
         sender.send(can.Message(arbitration_id=0x000, data=[0x01, 0x00], is_extended_id=False))  # start all
         time.sleep(0.1)
-        late_p99 = _sync_loop(sender, rate, seconds, spin)
+        if spin:
+            late_p99 = _sync_loop(sender, rate, seconds, spin)
+        else:  # SocketCAN: the kernel's broadcast manager times the SYNC, as the gateway does
+            task = sender.send_periodic(
+                can.Message(arbitration_id=0x80, data=b"", is_extended_id=False), 1 / rate
+            )
+            time.sleep(seconds)
+            task.stop()
+            late_p99 = monitor.sync_jitter_p99(1.0 / rate)
         time.sleep(0.05)
         sender.send(can.Message(arbitration_id=0x000, data=[0x80, 0x00], is_extended_id=False))  # pre-op
         time.sleep(0.05)
@@ -95,7 +111,7 @@ def _trial(make_bus, rate: float, seconds: float, tpdo_ids: set[int], spin: bool
         notifier.stop()
         monitor_bus.shutdown()
         sender.shutdown()
-    result = {"rate_hz": rate, **monitor.verdict(1.0 / rate), "sync_late_p99_us": round(late_p99, 1)}
+    result = {"rate_hz": rate, **monitor.verdict(1.0 / rate), "sync_timing_p99_us": round(late_p99, 1)}
     result["ok"] = result["missed"] == 0 and result["late"] == 0 and result["syncs"] > WARMUP
     return result
 
