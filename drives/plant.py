@@ -8,6 +8,7 @@ renders and what the final errors of a run are measured against.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,7 +28,7 @@ class CalibrationError:
 
     yaw_deg: float = 0.3
     pitch_deg: float = 0.2
-    offset_mm: tuple[float, float, float] = (0.0, 3.0 / np.sqrt(2.0), 3.0 / np.sqrt(2.0))
+    offset_mm: tuple[float, float, float] = (0.0, 3.0 / math.sqrt(2.0), 3.0 / math.sqrt(2.0))
 
     def transform(self) -> np.ndarray:
         rot = Rotation.from_euler("ZY", [self.yaw_deg, self.pitch_deg], degrees=True)

@@ -1,0 +1,64 @@
+"""`cellgate demo`: the whole simulated cell on the embedded default, corrected and uncorrected."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..common import add_config, add_json, config_of, emit, table
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from tools.demo.camera_feed import error_args
+
+    p = sub.add_parser(
+        "demo",
+        help="run the whole simulated cell along the standard path, with and without vision correction",
+        description=(
+            "Runs the gateway daemon with the simulated CiA 402 drives on python-can's virtual bus, the "
+            "camera simulator (fed by the cell plant with a nacelle calibration error) and the vision "
+            "service over Zenoh on loopback, along the standard path: once with online correction and once "
+            "without. Each run takes about a minute of real time."
+        ),
+    )
+    add_config(p)
+    add_json(p)
+    p.add_argument("--only", choices=("corrected", "uncorrected"), help="run one of the two runs only")
+    error_args(p)
+    p.set_defaults(func=run_demo)
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    from tools.demo.camera_feed import error_of
+    from tools.demo.cell import run_once
+
+    cfg = config_of(args)
+    error = error_of(args)
+    progress = (lambda msg: print(msg, file=sys.stderr)) if args.json else print
+    runs = {}
+    for name in ("corrected", "uncorrected"):
+        if args.only in (None, name):
+            runs[name] = run_once(cfg, error, corrected=(name == "corrected"), log=progress)
+    out = {**runs, "paused": any(r.pop("paused") for r in runs.values())}
+    emit(out, args.json, lambda o: _text(o, error))
+    return 0 if all(r["job"] == "completed" for r in runs.values()) else 1
+
+
+def _text(out: dict, error) -> str:
+    runs = [k for k in ("corrected", "uncorrected") if k in out]
+    rows = [
+        ("final position error", "mm", *(f"{out[k]['final_position_error_mm']:.3f}" for k in runs)),
+        ("final angle error", "deg", *(f"{out[k]['final_angle_error_deg']:.4f}" for k in runs)),
+        ("corrections", "", *(str(out[k]["corrections"]) for k in runs)),
+        ("max following error", "mm", *(f"{out[k]['max_following_error_mm']:.3f}" for k in runs)),
+        ("limit violations", "", *(str(out[k]["limit_violations"]) for k in runs)),
+        ("cycle period", "ms", *(f"{out[k]['cycle']['period_ms']:.3f}" for k in runs)),
+        ("SYNC jitter p99", "us", *(f"{out[k]['cycle']['jitter_p99_us']:.1f}" for k in runs)),
+        ("missed cycles", "", *(str(out[k]["cycle"]["missed"]) for k in runs)),
+        ("job", "", *(str(out[k]["job"]) for k in runs)),
+    ]
+    head = (
+        f"nacelle calibration error: yaw {error.yaw_deg} deg, pitch {error.pitch_deg} deg, "
+        f"offset {list(error.offset_mm)} mm; paused: {str(out['paused']).lower()}"
+    )
+    return head + "\n" + table(rows, ("", "unit", *runs))

@@ -1,0 +1,87 @@
+"""The plant-driven camera: renders what the real camera would see, from the drives' actual positions.
+
+    python -m tools.demo.camera_feed --config CFG [--yaw-error DEG] [--pitch-error DEG] [--offset MM MM MM]
+
+It follows the gateway's status (the axes' actual counts and the status stamp), turns them into the
+true target pose in the real nacelle frame (drives.plant.CellPlant) and publishes a rendered frame
+on cell/<id>/camera/image stamped with the time those positions were read. Frames are rendered
+back to back (as fast as this machine renders them); each shows the newest status.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+import numpy as np
+
+from drives.plant import CalibrationError, CellPlant
+from gateway.config import AXIS_NAMES, load_config
+from gateway.messaging import KeySpace, MessageError, decode, open_session
+from gateway.messaging.gateway import GatewayStatus
+from vision.render import Effects
+from vision.sim_camera import CameraSimulator
+
+
+def error_args(parser: argparse.ArgumentParser) -> None:
+    """The calibration-error options shared by the camera feed and `cellgate demo`."""
+    default = CalibrationError()
+    parser.add_argument("--yaw-error", type=float, default=default.yaw_deg, help="nacelle yaw error, deg")
+    parser.add_argument(
+        "--pitch-error", type=float, default=default.pitch_deg, help="nacelle pitch error, deg"
+    )
+    parser.add_argument(
+        "--offset", type=float, nargs=3, default=list(default.offset_mm), metavar=("DX", "DY", "DZ"),
+        help="nacelle position error in frame B, mm",
+    )  # fmt: skip
+
+
+def error_of(args: argparse.Namespace) -> CalibrationError:
+    return CalibrationError(args.yaw_error, args.pitch_error, tuple(args.offset))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="camera_feed", description=__doc__.splitlines()[0])
+    ap.add_argument("--config", required=True)
+    ap.add_argument("--seed", type=int, default=0)
+    error_args(ap)
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config)
+    plant = CellPlant(cfg, error_of(args))
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+
+    latest: list[GatewayStatus] = []
+    fresh = threading.Event()
+
+    def on_status(sample) -> None:
+        try:
+            status = decode(GatewayStatus, sample.payload.to_bytes())
+        except MessageError:
+            return
+        latest[:] = [status]
+        fresh.set()
+
+    session = open_session(cfg)
+    sub = session.declare_subscriber(KeySpace(cfg.cell_id).gateway_status, on_status)
+    # 4x4 rays on edge pixels: ~0.1 s a frame instead of ~0.6 s at 16x16 (the bench renders at 16x16).
+    camera = CameraSimulator(cfg, Effects(supersample=4), session=session, seed=args.seed)
+    try:
+        while not stop.is_set():
+            if not fresh.wait(0.5):
+                continue
+            fresh.clear()
+            status = latest[0]
+            counts = np.array([status.axes[n].actual_counts for n in AXIS_NAMES])
+            camera.publish(plant.target_in_B(plant.platform.joints.from_counts(counts)), stamp=status.stamp)
+    finally:
+        camera.close()
+        sub.undeclare()
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,204 @@
+"""One demo run of the simulated cell, and the figures of its run record."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from drives.plant import CalibrationError, CellPlant
+from gateway.config import AXIS_NAMES, CellConfig, load_config
+from gateway.daemon.client import DaemonClient, DaemonError
+from gateway.daemon.main import run_daemon
+from gateway.kinematics import JointSpace
+from gateway.messaging import KeySpace, open_session
+from gateway.record import STATES, latest_record, read_record
+from gateway.trajectory.path import load_path
+
+CAMERA_LATENCY_S = 3.0
+"""correction.max_age_s for the demo: the simulated camera renders a 2048x1536 frame in 0.3-1.5 s on
+this 2-core machine (a real camera delivers in tens of ms). Corrections are taken against the
+planned pose at the frame's stamp, so the latency costs only correction rate, never accuracy."""
+
+_PATH_FIELDS = (("trajectory", "path"), ("drives", "eds"), ("laser", "calibration"), ("zenoh", "config_file"))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def demo_config(base: CellConfig, workdir: Path) -> Path:
+    """The base cell as a standalone file in `workdir`: a fresh loopback port and virtual channel,
+    absolute paths, the run record in workdir/runs, and the demo camera's latency allowance."""
+    data = base.model_dump(mode="json")
+    for section, key in _PATH_FIELDS:
+        if data[section].get(key):
+            data[section][key] = str(base.resolve(data[section][key]))
+    data["zenoh"]["endpoint"] = f"tcp/127.0.0.1:{free_port()}"
+    data["can"].update(interface="virtual", channel=f"demo-{uuid.uuid4().hex[:8]}")
+    data["gateway"]["record_dir"] = str(workdir / "runs")
+    data["correction"]["max_age_s"] = CAMERA_LATENCY_S
+    path = workdir / "cell.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def run_once(
+    base: CellConfig, error: CalibrationError, corrected: bool, timeout_s: float = 600.0, log=print
+) -> dict:
+    """Run the standard path once on the simulated cell; the RUN object of `cellgate demo --json`."""
+    with tempfile.TemporaryDirectory(prefix="cellgate-demo-") as tmp:
+        workdir = Path(tmp)
+        cfg_path = demo_config(base, workdir)
+        cfg = load_config(cfg_path)
+        stop = threading.Event()
+        failure: list[BaseException] = []
+
+        def daemon() -> None:
+            try:
+                run_daemon(cfg, stop, sim_drives=True)
+            except BaseException as exc:  # reported by the caller
+                failure.append(exc)
+
+        thread = threading.Thread(target=daemon, name="gateway-daemon", daemon=True)
+        thread.start()
+        procs: list[subprocess.Popen] = []
+        try:
+            with DaemonClient(cfg) as client:
+                status = _wait_ready(client, failure)
+                if corrected:
+                    procs = _start_vision(cfg_path, error, workdir)
+                    _wait_first_pose(cfg, procs)
+                log(f"{'corrected' if corrected else 'uncorrected'} run: job started")
+                started = client.command("start")
+                status = _wait_job(client, started["job"], timeout_s, log)
+            q_end = JointSpace(cfg.axes).from_counts(
+                np.array([status.axes[n].actual_counts for n in AXIS_NAMES])
+            )
+            distance, angle = CellPlant(cfg, error).error_to(q_end, load_path(cfg)[-1])
+            corrections = int(status.corrections.get("applied", 0))
+        finally:
+            for p in procs:
+                p.terminate()
+            for p in procs:
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+            stop.set()
+            thread.join(30)
+        if failure:
+            raise failure[0]
+        header, cycles, events = read_record(latest_record(workdir / "runs"))
+        return {
+            "final_position_error_mm": distance,
+            "final_angle_error_deg": angle,
+            "corrections": corrections,
+            "job": status.job.state if status.job else None,
+            "fault": status.fault.message if status.fault else None,
+            **record_figures(cfg, header, cycles, events),
+        }
+
+
+def record_figures(cfg: CellConfig, header: dict, cycles: np.ndarray, events: list[dict]) -> dict:
+    """Following error, limit violations, pauses and cycle timing over the job, from the run record."""
+    moving = np.isin(cycles["state"], [STATES.index(s) for s in ("RUNNING", "MOVING", "PAUSING", "STOPPING")])
+    job = cycles[moving] if moving.any() else cycles
+    joints = JointSpace(cfg.axes)
+    mm = [i for i, n in enumerate(AXIS_NAMES) if n != "C"]
+    q = joints.from_counts(cycles["cmd"])
+    dt = cfg.cycle_s
+    # Velocity from consecutive targets; acceleration over a 5-cycle stride, where one count of
+    # quantization is below 2% of amax (a 1-cycle second difference of counts is mostly quantization).
+    v = np.abs(np.diff(q, axis=0)) / dt
+    s = 5
+    a = np.abs(q[2 * s :] - 2 * q[s:-s] + q[: -2 * s]) / (s * dt) ** 2 if len(q) > 2 * s else np.zeros((0, 5))
+    outside = (q < joints.lower - 1e-9) | (q > joints.upper + 1e-9)
+    violations = int(outside.any(axis=1).sum() + (v > joints.vmax * 1.01).any(axis=1).sum())
+    violations += int((a > joints.amax * 1.02).any(axis=1).sum())
+    jitter = np.abs(cycles["jitter_us"]).astype(float)
+    missed = int(np.maximum(np.diff(cycles["cycle"].astype(np.int64)) - 1, 0).sum())
+    paused = any(e.get("kind") == "state" and e.get("state") in ("PAUSING", "PAUSED") for e in events)
+    return {
+        "max_following_error_mm": float(np.abs(job["ferr"][:, mm]).max()) if len(job) else 0.0,
+        "limit_violations": violations,
+        "paused": paused,
+        "cycle": {
+            "period_ms": float(np.median(np.diff(cycles["t_s"]))) * 1e3 if len(cycles) > 1 else cfg.cycle_ms,
+            "jitter_p99_us": float(np.percentile(jitter, 99)) if len(jitter) else 0.0,
+            "missed": missed,
+            "cycles": len(cycles),
+        },
+    }
+
+
+def _wait_ready(client: DaemonClient, failure: list) -> object:
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:
+        if failure:
+            raise failure[0]
+        try:
+            status = client.next_status(timeout=1.0)
+        except DaemonError:
+            continue
+        if status.state == "IDLE":
+            return status
+    raise DaemonError("the gateway daemon did not reach IDLE within 60 s")
+
+
+def _start_vision(cfg_path: Path, error: CalibrationError, workdir: Path) -> list[subprocess.Popen]:
+    err = ["--yaw-error", str(error.yaw_deg), "--pitch-error", str(error.pitch_deg), "--offset"]
+    err += [str(v) for v in error.offset_mm]
+    logs = [open(workdir / f"{name}.log", "w") for name in ("vision", "camera")]  # noqa: SIM115
+    return [
+        subprocess.Popen([sys.executable, "-m", "tools.cli.main", "vision", "--config", str(cfg_path)],
+                         stdout=logs[0], stderr=subprocess.STDOUT),
+        subprocess.Popen([sys.executable, "-m", "tools.demo.camera_feed", "--config", str(cfg_path), *err],
+                         stdout=logs[1], stderr=subprocess.STDOUT),
+    ]  # fmt: skip
+
+
+def _wait_first_pose(cfg: CellConfig, procs: list[subprocess.Popen], timeout_s: float = 120.0) -> None:
+    """Wait until the vision service has published a pose, so the job starts with vision running."""
+    seen = threading.Event()
+    session = open_session(cfg)
+    sub = session.declare_subscriber(KeySpace(cfg.cell_id).vision_pose, lambda _s: seen.set())
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not seen.wait(0.5):
+            dead = [p for p in procs if p.poll() is not None]
+            if dead or time.monotonic() > deadline:
+                raise DaemonError(
+                    f"the vision pipeline did not publish a pose (exited: {[p.args[2:4] for p in dead]})"
+                )
+    finally:
+        sub.undeclare()
+        session.close()
+
+
+def _wait_job(client: DaemonClient, job_id: int, timeout_s: float, log) -> object:
+    deadline = time.monotonic() + timeout_s
+    last = -1.0
+    while time.monotonic() < deadline:
+        status = client.next_status(timeout=5.0)
+        job = status.job
+        if job is None or job.id != job_id:
+            continue
+        if job.state in ("completed", "aborted", "faulted"):
+            return status
+        progress = job.progress or 0.0
+        if progress - last >= 0.1:
+            last = progress
+            applied = status.corrections.get("applied", 0)
+            log(f"  phase {job.phase + 1}/{job.phases} {100 * progress:5.1f}%  corrections {applied}")
+    raise DaemonError(f"job {job_id} did not end within {timeout_s:g} s")
