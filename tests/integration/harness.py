@@ -20,7 +20,7 @@ from tools import vcan
 
 REPO = Path(__file__).resolve().parents[2]
 CYCLE_MS = 8.0  # relaxed cycle inside UML: clock reads are trapped syscalls, one virtual CPU
-UML_TIMEOUT_S = 600.0
+UML_TIMEOUT_S = 900.0
 
 
 def vcan_present() -> bool:
