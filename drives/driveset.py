@@ -26,8 +26,12 @@ def eds_path(cfg: CellConfig) -> Path:
 
 
 def open_bus(cfg: CellConfig) -> can.BusABC:
-    """A python-can bus for the config's `can:` section."""
-    return can.Bus(interface=cfg.can.interface, channel=cfg.can.channel)
+    """A python-can bus for the config's `can:` section (ValueError naming it if it cannot be opened)."""
+    try:
+        return can.Bus(interface=cfg.can.interface, channel=cfg.can.channel)
+    except (OSError, can.CanError) as exc:
+        why = getattr(exc, "strerror", None) or str(exc)
+        raise ValueError(f"can: cannot open {cfg.can.interface}:{cfg.can.channel}: {why}") from None
 
 
 class DriveSet:

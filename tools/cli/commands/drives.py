@@ -48,9 +48,30 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--sync-loss-periods", type=integer, metavar="N", help="SYNC periods missed before 0x8700")
     p.add_argument("--silence", action="append", default=[], metavar="NODE", help="start this node silenced")
-    p.add_argument("--delay-tpdo", action="append", default=[], type=_node_value, metavar="NODE:MS")
-    p.add_argument("--drop-tpdo", action="append", default=[], type=_node_value, metavar="NODE:N|all")
-    p.add_argument("--fault", action="append", default=[], type=_node_value, metavar="NODE:CODE")
+    p.add_argument(
+        "--delay-tpdo",
+        action="append",
+        default=[],
+        type=_node_value,
+        metavar="NODE:MS",
+        help="send its TPDOs MS later",
+    )
+    p.add_argument(
+        "--drop-tpdo",
+        action="append",
+        default=[],
+        type=_node_value,
+        metavar="NODE:N|all",
+        help="drop its next N TPDOs",
+    )
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        type=_node_value,
+        metavar="NODE:CODE",
+        help="fault it at start",
+    )
     p.set_defaults(func=run)
 
 
