@@ -4,8 +4,9 @@
 cycle; the tests command the daemon over Zenoh (the CLI and a client session) and check the bus
 from a `candump -L` capture. Timeouts are relaxed for UML's single virtual CPU (timer hiccups of
 100-600 ms occur there): heartbeat timeout 1 s, drives' SYNC loss after 50 periods, following-error
-windows three times the default cell's (the drives process integrates its motors in wall time and
-lags behind when UML stalls it).
+windows ten times the default cell's (the drives process integrates its motors in wall time, capped
+per SYNC, so a UML stall leaves it hundreds of ms behind), with gateway.end_tolerance 0.05 so a job
+still completes only within half of the default cell's window of its planned end.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from .harness import CYCLE_MS, REPO, DrivesProcess
 pytestmark = pytest.mark.vcan
 
 HEARTBEAT_TIMEOUT_MS = 1000.0
+DAEMON_CYCLE_MS = 2 * CYCLE_MS
 PATH_ROWS = 100  # the first 1000 mm of the standard path (about 20 s), plus the approach
 
 
@@ -43,16 +45,23 @@ def _free_port() -> int:
 def cell(tmp_path):
     """(config path, short path file, drives process, client) with the daemon ready on vcan0."""
     data = yaml.safe_load((PROJECT_CONFIG_DIR / "cell.yaml").read_text())
-    data.update(cycle_ms=CYCLE_MS)
+    # The daemon runs at twice the harness cycle: one virtual CPU serves it, the drives and candump.
+    data.update(cycle_ms=DAEMON_CYCLE_MS)
     for axis in data["axes"].values():
-        axis["following_error_window"] = 3 * axis.get("following_error_window", 1.0)
+        axis["following_error_window"] = 10 * axis.get("following_error_window", 1.0)
     data["can"] = {"interface": "socketcan", "channel": "vcan0", "bitrate": 1000000}
     data["zenoh"]["endpoint"] = f"tcp/127.0.0.1:{_free_port()}"
     # UML has no POSIX shared memory for Zenoh's shm transport: plain TCP on loopback.
     (tmp_path / "zenoh.json5").write_text("{transport: {shared_memory: {enabled: false}}}\n")
     data["zenoh"]["config_file"] = str(tmp_path / "zenoh.json5")
     data["trajectory"]["path"] = str(PROJECT_CONFIG_DIR / "standard_path.csv")
-    data["drives"] = {"eds": str(PROJECT_CONFIG_DIR / "drive.eds"), "sync_loss_periods": 50}
+    # step_tolerance: the simulated drives check target steps against the wall time since their last
+    # SYNC, which a UML stall shrinks to nothing when two SYNCs are processed back to back
+    data["drives"] = {
+        "eds": str(PROJECT_CONFIG_DIR / "drive.eds"),
+        "sync_loss_periods": 50,
+        "step_tolerance": 100.0,
+    }
     data["gateway"] = {
         "record_dir": str(tmp_path / "runs"),
         "heartbeat_timeout_ms": HEARTBEAT_TIMEOUT_MS,
@@ -61,6 +70,8 @@ def cell(tmp_path):
         "sdo_timeout_s": 2.0,
         "enable_timeout_s": 3.0,
         "overrun_limit": 50,
+        "end_tolerance": 0.05,
+        "status_hz": 10.0,
     }
     cfg_path = tmp_path / "cell.yaml"
     cfg_path.write_text(yaml.safe_dump(data))
@@ -145,7 +156,7 @@ def test_job_streams_sync_and_every_rpdo_every_cycle(candump, cell):
 
     frames = candump.frames()
     syncs = [i for i, f in enumerate(frames) if f.can_id == 0x080]
-    assert len(syncs) > 500
+    assert len(syncs) > 300
     rpdos = {0x200 + cfg.axes[n].node_id for n in AXIS_NAMES}
     for a, b in itertools.pairwise(syncs[10:]):  # every cycle: one RPDO per node between two SYNCs
         between = sorted(f.can_id for f in frames[a + 1 : b] if 0x201 <= f.can_id <= 0x27F)
@@ -168,7 +179,7 @@ def test_silenced_drive_stops_all_axes_and_resume_after_reset_completes(candump,
     frames = candump.frames()
     last_c = max(f.t for f in frames if f.can_id in (0x185, 0x705))
     fault_t = _fault_wall_time(cfg_path)
-    budget = (HEARTBEAT_TIMEOUT_MS + 2 * CYCLE_MS) / 1000.0
+    budget = (HEARTBEAT_TIMEOUT_MS + 2 * DAEMON_CYCLE_MS) / 1000.0
     assert fault_t - last_c <= budget + 0.25, f"stop began {fault_t - last_c:.3f} s after node 5 fell silent"
     _wait_status(client, lambda s: s.job.state == "faulted" and s.job.paused_at is not None, timeout=30)
     drives.control("silence C off")
