@@ -13,6 +13,7 @@ missed) within one SYNC period (else it is late). Rates go up until a trial fail
 from __future__ import annotations
 
 import argparse
+import gc
 import itertools
 import json
 import os
@@ -117,6 +118,7 @@ def _trial(make_bus, rate: float, seconds: float, tpdo_ids: set[int], spin: bool
 
 
 def _sweep(make_bus, rates, seconds: float, tpdo_ids: set[int], spin: bool) -> dict:
+    _trial(make_bus, rates[0], 0.5, tpdo_ids, spin)  # warm-up, discarded (first-run effects)
     trials, best = [], None
     for rate in rates:
         trial = _trial(make_bus, rate, seconds, tpdo_ids, spin)
@@ -135,6 +137,7 @@ def bench_host(seconds: float) -> dict:
     sys.setswitchinterval(0.0002)  # threads share one GIL: hand it over within 200 us, not 5 ms
     channel = f"bench-drives-{os.getpid()}"
     drives = DriveSet(cfg, can.Bus(interface="virtual", channel=channel)).start()
+    gc.freeze()  # as `cellgate drives` does: no gen-2 collection pauses over the loaded dictionaries
     try:
         tpdo_ids = {0x180 + d.node.id for d in drives}
         out = _sweep(

@@ -8,6 +8,7 @@ every node has booted, then reads runtime-control commands from stdin, one per l
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import signal
 import sys
@@ -103,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     drives.start()
+    gc.freeze()  # the dictionaries and modules loaded so far never need collecting: no 20 ms gen-2 pauses
     try:
         for line in commands:
             drives.control(line)
