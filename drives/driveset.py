@@ -76,6 +76,7 @@ class DriveSet:
         if self.bus is None:
             self.bus = open_bus(self.cfg)
         self.network = canopen.Network(self.bus)
+        self.network.NOTIFIER_CYCLE = 0.1  # the receive thread notices stop() within 0.1 s
         self.network.connect()
         for drive in self:
             drive.attach(self.network)

@@ -29,6 +29,7 @@ class Bus(can.Listener):
         self.frames: list[can.Message] = []
         self.lock = threading.Lock()
         self.net = canopen.Network(can.Bus(interface="virtual", channel=channel))
+        self.net.NOTIFIER_CYCLE = 0.1
         self.net.listeners.append(self)
         self.net.connect()
         self.nodes = {}
