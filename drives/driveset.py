@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import socket
 import threading
 import time
 from pathlib import Path
@@ -28,10 +29,29 @@ def eds_path(cfg: CellConfig) -> Path:
 def open_bus(cfg: CellConfig) -> can.BusABC:
     """A python-can bus for the config's `can:` section (ValueError naming it if it cannot be opened)."""
     try:
-        return can.Bus(interface=cfg.can.interface, channel=cfg.can.channel)
+        bus = can.Bus(interface=cfg.can.interface, channel=cfg.can.channel)
     except (OSError, can.CanError) as exc:
         why = getattr(exc, "strerror", None) or str(exc)
         raise ValueError(f"can: cannot open {cfg.can.interface}:{cfg.can.channel}: {why}") from None
+    enlarge_receive_buffer(bus)
+    return bus
+
+
+def enlarge_receive_buffer(bus: can.BusABC, size: int = 4 << 20) -> None:
+    """Give a SocketCAN socket a large receive buffer, so a process that stalls for a moment (one
+    shared CPU inside UML) queues a second of frames instead of dropping SDO requests or SYNCs."""
+    sock = getattr(bus, "socket", None)
+    if sock is None:
+        return  # not SocketCAN (the virtual bus queues without limit)
+    for option in (_SO_RCVBUFFORCE, socket.SO_RCVBUF):  # FORCE passes rmem_max where permitted
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, size)
+            return
+        except OSError:
+            continue
+
+
+_SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 
 
 class DriveSet:

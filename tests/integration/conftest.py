@@ -111,9 +111,11 @@ def master(vcan_config):
     from canopen.profiles.p402 import BaseNode402
 
     from drives import eds_path
+    from drives.driveset import enlarge_receive_buffer
 
     net = canopen.Network()
     net.connect(interface="socketcan", channel="vcan0")
+    enlarge_receive_buffer(net.bus)  # the test process may stall too: queue, do not drop
     eds = str(eds_path(vcan_config))
     net.axes = {}
     for name, axis in vcan_config.axes.items():
