@@ -364,6 +364,8 @@ class Master:
         node.nmt.send_command(0x80)  # enter PRE-OPERATIONAL
         sdo = node.sdo
         sdo[0x6060].raw = 8  # cyclic synchronous position
+        if 0x1006 in node.object_dictionary:  # communication cycle period: the SYNC period, us
+            sdo[0x1006].raw = round(self.cfg.cycle_ms * 1000)
         sdo[0x1017].raw = round(g.heartbeat_ms)
         if 0x1016 in node.object_dictionary:
             sdo[0x1016][1].raw = (g.node_id << 16) | round(g.heartbeat_timeout_ms)

@@ -4,9 +4,10 @@
 cycle; the tests command the daemon over Zenoh (the CLI and a client session) and check the bus
 from a `candump -L` capture. Timeouts are relaxed for UML's single virtual CPU (timer hiccups of
 100-600 ms occur there): heartbeat timeout 1 s, drives' SYNC loss after 50 periods, following-error
-windows ten times the default cell's (the drives process integrates its motors in wall time, capped
-per SYNC, so a UML stall leaves it hundreds of ms behind), with gateway.end_tolerance 0.05 so a job
-still completes only within half of the default cell's window of its planned end.
+windows ten times and vmax a third of the default cell's (the drives process integrates its
+motors in wall time, capped per SYNC, so a UML stall leaves it hundreds of ms behind), with
+gateway.end_tolerance 0.05 so a job still completes only within half of the default cell's window
+of its planned end.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ pytestmark = pytest.mark.vcan
 
 HEARTBEAT_TIMEOUT_MS = 1000.0
 DAEMON_CYCLE_MS = 2 * CYCLE_MS
-PATH_ROWS = 100  # the first 1000 mm of the standard path (about 20 s), plus the approach
+PATH_ROWS = 50  # the first 500 mm of the standard path (about 30 s at a third of vmax), plus the approach
 
 
 def _free_port() -> int:
@@ -47,8 +48,9 @@ def cell(tmp_path):
     data = yaml.safe_load((PROJECT_CONFIG_DIR / "cell.yaml").read_text())
     # The daemon runs at twice the harness cycle: one virtual CPU serves it, the drives and candump.
     data.update(cycle_ms=DAEMON_CYCLE_MS)
-    for axis in data["axes"].values():
+    for axis in data["axes"].values():  # slower and wider: a UML stall must not fake a following error
         axis["following_error_window"] = 10 * axis.get("following_error_window", 1.0)
+        axis["vmax"] = axis["vmax"] / 3
     data["can"] = {"interface": "socketcan", "channel": "vcan0", "bitrate": 1000000}
     data["zenoh"]["endpoint"] = f"tcp/127.0.0.1:{_free_port()}"
     # UML has no POSIX shared memory for Zenoh's shm transport: plain TCP on loopback.
