@@ -10,6 +10,7 @@ run on the SYNC clock. The drive works in encoder counts; `AxisConfig` supplies 
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
 from collections.abc import Callable
@@ -90,7 +91,8 @@ class SimDrive:
         self._pending: set[int] = set()  # COB-IDs of synchronous RPDOs received since the last SYNC
         self._sync_cob: int | None = None
         self._master_cob: int | None = None
-        self._timers: set[threading.Timer] = set()
+        self._delayed: queue.SimpleQueue = queue.SimpleQueue()  # (due, cob_id, frame) of delayed TPDOs
+        self._delayer: threading.Thread | None = None
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
         for rpdo in self.node.rpdo.values():
@@ -187,8 +189,9 @@ class SimDrive:
 
     def detach(self) -> None:
         with self.lock:
-            for t in list(self._timers):
-                t.cancel()
+            if self._delayer is not None:
+                self._delayed.put(None)
+                self._delayer = None
             self.node.nmt.stop_heartbeat()
             if self.network is not None:  # so the node can join a network again (restart)
                 self.network.subscribe(self.node.sdo.rx_cobid, self.node.sdo.on_request)
@@ -460,14 +463,21 @@ class SimDrive:
                 self.network.send_message(pdo.cob_id, frame)
 
     def _later(self, delay: float, cob_id: int, frame: bytes) -> None:
-        def send() -> None:
-            self._timers.discard(timer)
-            self.network.send_message(cob_id, frame)
+        """Send a frame `delay` s from now, in order behind the frames already delayed."""
+        if self._delayer is None:
+            self._delayer = threading.Thread(
+                target=self._run_delayed, name=f"tpdo-delay-{self.node.id}", daemon=True
+            )
+            self._delayer.start()
+        self._delayed.put((time.monotonic() + delay, cob_id, frame))
 
-        timer = threading.Timer(delay, send)
-        timer.daemon = True
-        self._timers.add(timer)
-        timer.start()
+    def _run_delayed(self) -> None:
+        while (item := self._delayed.get()) is not None:
+            due, cob_id, frame = item
+            time.sleep(max(0.0, due - time.monotonic()))
+            network = self.network
+            if network is not None:
+                network.send_message(cob_id, frame)
 
     def poll(self, now: float) -> None:
         """Called by the drive set's clock between SYNCs: free-running ticks and the watchdogs."""
