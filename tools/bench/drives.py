@@ -129,6 +129,21 @@ def _sweep(make_bus, rates, seconds: float, tpdo_ids: set[int], spin: bool) -> d
     return {"max_sync_hz": best, "trials": trials}
 
 
+def _cost_per_sync(drives, channel: str, n: int = 500) -> float:
+    """CPU time of one SYNC's work for every axis (latch, TPDOs, motor), called directly, us."""
+    bus = can.Bus(interface="virtual", channel=channel)
+    bus.send(can.Message(arbitration_id=0x000, data=[0x01, 0x00], is_extended_id=False))
+    time.sleep(0.1)
+    start = time.process_time()
+    for _ in range(n):
+        for drive in drives:
+            drive._on_sync(0x80, b"", 0.0)
+    cost = (time.process_time() - start) / n * 1e6
+    bus.send(can.Message(arbitration_id=0x000, data=[0x80, 0x00], is_extended_id=False))
+    bus.shutdown()
+    return round(cost, 1)
+
+
 def bench_host(seconds: float) -> dict:
     """Drives in this process on the python-can virtual bus (the embedded default's setup)."""
     from drives import DriveSet
@@ -140,13 +155,14 @@ def bench_host(seconds: float) -> dict:
     gc.freeze()  # as `cellgate drives` does: no gen-2 collection pauses over the loaded dictionaries
     try:
         tpdo_ids = {0x180 + d.node.id for d in drives}
+        cost = _cost_per_sync(drives, channel)
         out = _sweep(
             lambda: can.Bus(interface="virtual", channel=channel), HOST_RATES, seconds, tpdo_ids, True
         )
     finally:
         drives.stop()
         drives.bus.shutdown()
-    return {"bus": "virtual (in-process)", "axes": len(tpdo_ids), **out}
+    return {"bus": "virtual (in-process)", "axes": len(tpdo_ids), "cpu_per_sync_us": cost, **out}
 
 
 def bench_vcan(seconds: float) -> dict:
