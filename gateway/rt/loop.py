@@ -137,6 +137,7 @@ class RtLoop:
         self.scheduling = ""
         self._stop = threading.Event()
         self._last_sync_ns: int | None = None
+        self._sync_lost = False
         self._settle_cycles = 0
         self._stop_recorded = False
 
@@ -226,12 +227,15 @@ class RtLoop:
         # 4. RPDOs, before the SYNC ----------------------------------------------------------------
         synced = master.sync_count
         self._hist[(master.sync_count + 1) % _HIST] = list(cmd)
-        master.write_targets(cmd)
+        if not self._sync_lost:  # after a lost kernel SYNC: no second target before the next SYNC
+            master.write_targets(cmd)
         written = clock.now_ns()
         if master.kernel_sync:
             # 5. SYNC from the kernel (socketcan BCM): the cycle follows it; late if one passed already
             late = master.sync_count != synced
-            master.wait_sync(synced, 4 * self.period_ns / 1e9)
+            self._sync_lost = not master.wait_sync(synced, 4 * self.period_ns / 1e9)
+            if self._sync_lost:
+                self.stats.missed += 1
             sent = master.last_sync_ns
             deadline = (self._last_sync_ns or sent - self.period_ns) + self.period_ns
             self._last_sync_ns = sent
