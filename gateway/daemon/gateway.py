@@ -125,7 +125,7 @@ class Gateway:
         try:
             self._wait(lambda: loop.playback is None or loop.playback.stopped, 30.0, "the controlled stop")
             with loop.lock:
-                loop._set_state("DISABLED", reason="deactivate")  # drives leaving ENABLED is no fault now
+                loop._set_state("DISABLING", reason="deactivate")  # drives leaving ENABLED is no fault now
             self.master.disable()
         except (MasterError, TimeoutError) as exc:
             log.error("deactivate", extra={"fields": {"error": str(exc)}})

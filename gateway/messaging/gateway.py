@@ -1,7 +1,8 @@
 """Gateway daemon messages: status out (cell/<id>/gateway/status), commands in (cell/<id>/gateway/cmd/<verb>).
 
 GatewayStatus (published at gateway.status_hz):
-  stamp, seq; state: DISABLED | ENABLING | IDLE | RUNNING | MOVING | PAUSING | PAUSED | STOPPING | FAULT;
+  stamp, seq; state: DISABLED | ENABLING | IDLE | RUNNING | MOVING | PAUSING | PAUSED | STOPPING |
+  FAULT | DISABLING;
   fault: {kind, axis, message} or null; axes: {X: AxisStatus, ...}; job: JobStatus or null;
   pose: planned target pose in A [x, y, z mm, pitch, yaw deg] (null entries before any plan);
   correction: active correction [dx, dy, dz mm, rx, ry, rz rotation vector deg];

@@ -34,7 +34,18 @@ import numpy as np
 from gateway.config import AXIS_NAMES, CellConfig
 
 FORMAT_VERSION = 1
-STATES = ("DISABLED", "ENABLING", "IDLE", "RUNNING", "MOVING", "PAUSING", "PAUSED", "STOPPING", "FAULT")
+STATES = (
+    "DISABLED",
+    "ENABLING",
+    "IDLE",
+    "RUNNING",
+    "MOVING",
+    "PAUSING",
+    "PAUSED",
+    "STOPPING",
+    "FAULT",
+    "DISABLING",
+)
 
 CYCLE_DTYPE = np.dtype(
     [

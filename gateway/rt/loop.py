@@ -192,7 +192,11 @@ class RtLoop:
             dropped = None
             for i, link in enumerate(links):
                 on = link.state == "OPERATION ENABLED"
-                if self.enabled[i] and not on and self.state not in ("DISABLED", "ENABLING", "FAULT"):
+                if (
+                    self.enabled[i]
+                    and not on
+                    and self.state not in ("DISABLED", "ENABLING", "FAULT", "DISABLING")
+                ):
                     dropped = Fault(
                         "drive_fault", link.axis, f"{link.label} left OPERATION ENABLED (now {link.state})"
                     )
