@@ -115,6 +115,11 @@ class Gateway:
         if self.loop.state == "FAULT":
             raise MasterError(f"enable: {self.loop.fault.message}")
 
+    @property
+    def loop_thread_id(self) -> int | None:
+        """Native id of the real-time loop's thread (None before activate)."""
+        return self._thread.native_id if self._thread is not None else None
+
     def deactivate(self) -> None:
         """Controlled stop of any motion, disable every drive, stop the loop."""
         loop = self.loop

@@ -17,6 +17,7 @@ import time
 
 from gateway.config import CellConfig
 from gateway.messaging import open_session
+from gateway.rt.clock import set_threads_realtime
 
 from .corrections import CorrectionWorker
 from .gateway import Gateway
@@ -85,12 +86,19 @@ def run_daemon(cfg: CellConfig, stop: threading.Event | None = None, sim_drives:
                 }
             },
         )
-        gateway.configure()
-        gateway.activate()
+        # Zenoh first: opening a session starts its threads and sockets, a burst of work that must
+        # not fall into the first cycles of the running loop.
         session = open_session(cfg, hub=True)
         gateway.session = session
+        gateway.configure()
+        gateway.activate()
         service = ZenohService(gateway, session)
         corrections = CorrectionWorker(gateway, session)
+        if cfg.gateway.rt_priority > 0:
+            # A helper thread preempted while it holds the GIL stalls the loop (priority inversion
+            # through the GIL): the CAN notifiers, the simulated drives and the workers run just
+            # below the loop's priority.
+            set_threads_realtime(cfg.gateway.rt_priority - 1, skip={gateway.loop_thread_id})
         log.info(
             "ready",
             extra={

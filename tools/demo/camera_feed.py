@@ -4,8 +4,8 @@
 
 It follows the gateway's status (the axes' actual counts and the status stamp), turns them into the
 true target pose in the real nacelle frame (drives.plant.CellPlant) and publishes a rendered frame
-on cell/<id>/camera/image stamped with the time those positions were read. Frames are rendered
-back to back (as fast as this machine renders them); each shows the newest status.
+on cell/<id>/camera/image stamped with the time those positions were read, at camera.rate_hz or
+as fast as this machine renders them, whichever is slower; each frame shows the newest status.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import argparse
 import signal
 import sys
 import threading
+import time
 
 import numpy as np
 
@@ -68,8 +69,11 @@ def main(argv: list[str] | None = None) -> int:
     sub = session.declare_subscriber(KeySpace(cfg.cell_id).gateway_status, on_status)
     # 4x4 rays on edge pixels: ~0.1 s a frame instead of ~0.6 s at 16x16 (the bench renders at 16x16).
     camera = CameraSimulator(cfg, Effects(supersample=4), session=session, seed=args.seed)
+    period = 1.0 / cfg.camera.rate_hz
+    due = time.monotonic()
     try:
-        while not stop.is_set():
+        while not stop.wait(max(0.0, due - time.monotonic())):
+            due = max(due + period, time.monotonic())
             if not fresh.wait(0.5):
                 continue
             fresh.clear()

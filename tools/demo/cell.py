@@ -17,12 +17,14 @@ import yaml
 from drives.plant import CalibrationError, CellPlant
 from gateway.config import AXIS_NAMES, CellConfig, load_config
 from gateway.daemon.client import DaemonClient, DaemonError
-from gateway.daemon.main import run_daemon
 from gateway.kinematics import JointSpace
 from gateway.messaging import KeySpace, open_session
 from gateway.record import STATES, latest_record, read_record
 from gateway.trajectory.path import load_path
 
+CAMERA_RATE_HZ = 2.0
+"""Frame rate of the demo's simulated camera: rendering is the costliest part of the simulation and
+shares the two cores with the real-time loop."""
 CAMERA_LATENCY_S = 3.0
 """correction.max_age_s for the demo: the simulated camera renders a 2048x1536 frame in 0.3-1.5 s on
 this 2-core machine (a real camera delivers in tens of ms). Corrections are taken against the
@@ -48,6 +50,17 @@ def demo_config(base: CellConfig, workdir: Path) -> Path:
     data["can"].update(interface="virtual", channel=f"demo-{uuid.uuid4().hex[:8]}")
     data["gateway"]["record_dir"] = str(workdir / "runs")
     data["correction"]["max_age_s"] = CAMERA_LATENCY_S
+    data["camera"]["rate_hz"] = CAMERA_RATE_HZ
+    # The simulated drives share this process (and its GIL) with the loop: SCHED_FIFO keeps the
+    # loop's deadlines (set_realtime falls back to normal scheduling where it is not permitted).
+    data["gateway"]["rt_priority"] = max(data["gateway"]["rt_priority"], 50)
+    # ... and stalls of a few tens of ms still happen there (Python threads, two cores shared with
+    # the camera renderer and the replans), which real drives on their own hardware never see: the
+    # simulated drives' SYNC-loss window, the gateway's feedback-loss window and its overrun limit
+    # are widened to 100 ms. The timing figures of the run report every such stall.
+    data["drives"]["sync_loss_periods"] = max(data["drives"]["sync_loss_periods"], 50)
+    data["gateway"]["feedback_loss_cycles"] = max(data["gateway"]["feedback_loss_cycles"], 50)
+    data["gateway"]["overrun_limit"] = max(data["gateway"]["overrun_limit"], 50)
     path = workdir / "cell.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
@@ -61,44 +74,27 @@ def run_once(
         workdir = Path(tmp)
         cfg_path = demo_config(base, workdir)
         cfg = load_config(cfg_path)
-        stop = threading.Event()
-        failure: list[BaseException] = []
-
-        def daemon() -> None:
-            try:
-                run_daemon(cfg, stop, sim_drives=True)
-            except BaseException as exc:  # reported by the caller
-                failure.append(exc)
-
-        thread = threading.Thread(target=daemon, name="gateway-daemon", daemon=True)
-        thread.start()
+        # The daemon is a process of its own, as on the cell PC: nothing here shares its GIL.
+        daemon = _spawn(
+            workdir, "gateway", ["tools.cli.main", "run", "--config", str(cfg_path), "--sim-drives"]
+        )
         procs: list[subprocess.Popen] = []
         try:
             with DaemonClient(cfg) as client:
-                status = _wait_ready(client, failure)
+                status = _wait_ready(client, daemon)
                 if corrected:
                     procs = _start_vision(cfg_path, error, workdir)
                     _wait_first_pose(cfg, procs)
                 log(f"{'corrected' if corrected else 'uncorrected'} run: job started")
                 started = client.command("start")
                 status = _wait_job(client, started["job"], timeout_s, log)
-            q_end = JointSpace(cfg.axes).from_counts(
-                np.array([status.axes[n].actual_counts for n in AXIS_NAMES])
-            )
+            counts = np.array([status.axes[n].actual_counts for n in AXIS_NAMES])
+            q_end = JointSpace(cfg.axes).from_counts(counts)
             distance, angle = CellPlant(cfg, error).error_to(q_end, load_path(cfg)[-1])
             corrections = int(status.corrections.get("applied", 0))
         finally:
-            for p in procs:
-                p.terminate()
-            for p in procs:
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-            stop.set()
-            thread.join(30)
-        if failure:
-            raise failure[0]
+            for p in [*procs, daemon]:
+                _stop(p)
         header, cycles, events = read_record(latest_record(workdir / "runs"))
         return {
             "final_position_error_mm": distance,
@@ -142,11 +138,29 @@ def record_figures(cfg: CellConfig, header: dict, cycles: np.ndarray, events: li
     }
 
 
-def _wait_ready(client: DaemonClient, failure: list) -> object:
+def _spawn(workdir: Path, name: str, args: list[str], nice: int = 0) -> subprocess.Popen:
+    """`python -m ARGS` as a child process, its output in workdir/NAME.log."""
+    with open(workdir / f"{name}.log", "w") as out:
+        return subprocess.Popen(
+            ["nice", "-n", str(nice), sys.executable, "-m", *args], stdout=out, stderr=subprocess.STDOUT
+        )
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """SIGTERM (a controlled stop for the daemon), then SIGKILL after 20 s."""
+    proc.terminate()
+    try:
+        proc.wait(20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+def _wait_ready(client: DaemonClient, daemon: subprocess.Popen) -> object:
     deadline = time.monotonic() + 60.0
     while time.monotonic() < deadline:
-        if failure:
-            raise failure[0]
+        if daemon.poll() is not None:
+            raise DaemonError(f"the gateway daemon exited ({daemon.returncode}) before it was ready")
         try:
             status = client.next_status(timeout=1.0)
         except DaemonError:
@@ -159,13 +173,11 @@ def _wait_ready(client: DaemonClient, failure: list) -> object:
 def _start_vision(cfg_path: Path, error: CalibrationError, workdir: Path) -> list[subprocess.Popen]:
     err = ["--yaw-error", str(error.yaw_deg), "--pitch-error", str(error.pitch_deg), "--offset"]
     err += [str(v) for v in error.offset_mm]
-    logs = [open(workdir / f"{name}.log", "w") for name in ("vision", "camera")]  # noqa: SIM115
+    # Below the gateway's priority, as on a cell PC where the motion loop comes first.
     return [
-        subprocess.Popen([sys.executable, "-m", "tools.cli.main", "vision", "--config", str(cfg_path)],
-                         stdout=logs[0], stderr=subprocess.STDOUT),
-        subprocess.Popen([sys.executable, "-m", "tools.demo.camera_feed", "--config", str(cfg_path), *err],
-                         stdout=logs[1], stderr=subprocess.STDOUT),
-    ]  # fmt: skip
+        _spawn(workdir, "vision", ["tools.cli.main", "vision", "--config", str(cfg_path)], nice=10),
+        _spawn(workdir, "camera", ["tools.demo.camera_feed", "--config", str(cfg_path), *err], nice=10),
+    ]
 
 
 def _wait_first_pose(cfg: CellConfig, procs: list[subprocess.Popen], timeout_s: float = 120.0) -> None:
