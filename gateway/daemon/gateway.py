@@ -34,7 +34,7 @@ from gateway.master.master import NMT_OPERATIONAL
 from gateway.record import RunRecord
 from gateway.rt.clock import Clock
 from gateway.rt.loop import CommandError, Job, RtLoop
-from gateway.rt.motion import joint_move
+from gateway.trajectory import plan_move
 
 log = logging.getLogger(__name__)
 
@@ -231,12 +231,7 @@ class Gateway:
         return plan
 
     def _plan_move(self, q_start, pose_goal):
-        """gateway.trajectory.plan_move where available, else a jerk-limited move in axis space."""
-        try:
-            from gateway.trajectory import plan_move
-        except ImportError:
-            return joint_move(self.platform, self.cfg, q_start, self.platform.inverse(pose_goal))
-        return plan_move(self.cfg, q_start, pose_goal)
+        return plan_move(self.platform, q_start, pose_goal, self.cfg.cycle_s)
 
     def reset(self) -> dict:
         """Clear a fault: recover lost nodes (boot, configure, start), fault-reset and enable the drives."""

@@ -37,9 +37,10 @@ from gateway.kinematics import PosePlatform
 from gateway.master import Master
 from gateway.record import STATES, RunRecord
 from gateway.supervision import Fault, Supervisor
+from gateway.trajectory import plan_joint_move
 
 from .clock import Clock, MonotonicClock, set_realtime
-from .motion import Playback, joint_move, stop_cycles
+from .motion import Playback, stop_cycles
 from .stats import CycleStats
 
 log = logging.getLogger(__name__)
@@ -484,7 +485,7 @@ class RtLoop:
             q_now = list(self.actual_q)
         rejoin = None
         if any(abs(a - b) > t for a, b, t in zip(q_now, q_path, self.end_tol)):
-            move = joint_move(self.platform, self.cfg, q_now, q_path)  # planned outside the lock
+            move = plan_joint_move(self.platform, q_now, q_path, self.cycle_s)  # planned outside the lock
             rejoin = Playback(move, self.cycle_s, name="rejoin")
         with self.lock:
             self._require("resume", "PAUSED")

@@ -14,7 +14,6 @@ amax / 2 on top of the plan's own.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -93,42 +92,3 @@ def stop_cycles(velocity_per_cycle: list[float], amax: list[float], cycle_s: flo
         return max(1, round(fixed_s / cycle_s))
     t = max(math.pi * abs(v) / cycle_s / a for v, a in zip(velocity_per_cycle, amax))
     return max(1, math.ceil(t / cycle_s))
-
-
-@dataclass(frozen=True)
-class JointMove:
-    """A rest-to-rest move in axis space, sampled per cycle (the plan interface Playback needs)."""
-
-    dt: float
-    q: np.ndarray
-    pose: np.ndarray
-
-    @property
-    def duration(self) -> float:
-        return self.dt * (len(self.q) - 1)
-
-
-def joint_move(platform, cfg, q0, q1) -> JointMove:
-    """Jerk-limited, time-synchronized move of all axes from rest at q0 to rest at q1 (ruckig).
-
-    Used to rejoin a paused path after a fault moved an axis off it, and as the approach to a
-    path's start; it stays inside the box between q0 and q1, so inside the limits of both.
-    """
-    from ruckig import InputParameter, Result, Ruckig, Trajectory
-
-    names = platform.joints.names
-    inp = InputParameter(5)
-    inp.current_position = [float(v) for v in q0]
-    inp.target_position = [float(v) for v in q1]
-    inp.max_velocity = [cfg.axes[n].vmax for n in names]
-    inp.max_acceleration = [cfg.axes[n].amax for n in names]
-    inp.max_jerk = [cfg.axes[n].jmax for n in names]
-    traj = Trajectory(5)
-    result = Ruckig(5).calculate(inp, traj)
-    if result not in (Result.Working, Result.Finished):
-        raise ValueError(f"no axis move from {list(q0)} to {list(q1)}: ruckig says {result}")
-    dt = cfg.cycle_s
-    n = max(2, math.ceil(traj.duration / dt) + 1)
-    q = np.array([traj.at_time(min(k * dt, traj.duration))[0] for k in range(n)])
-    platform.joints.check(q)
-    return JointMove(dt, q, platform.forward(q))

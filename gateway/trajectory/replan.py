@@ -153,25 +153,44 @@ def _held(values: np.ndarray, length: int) -> np.ndarray:
     return values if extra <= 0 else np.concatenate([values, np.repeat(values[-1:], extra, axis=0)])
 
 
+def _platform_and_dt(
+    cfg_or_platform: CellConfig | PosePlatform, dt: float | None
+) -> tuple[PosePlatform, float]:
+    if isinstance(cfg_or_platform, CellConfig):
+        return PosePlatform.from_config(cfg_or_platform), dt or cfg_or_platform.cycle_s
+    return cfg_or_platform, dt or 0.002
+
+
 def plan_move(
     cfg_or_platform: CellConfig | PosePlatform, q_start, pose_goal, dt: float | None = None
 ) -> Plan:
     """Jerk-limited move from rest at axis vector `q_start` to rest at target pose `pose_goal` (frame A).
 
+    The goal's IK is checked against every limit first (an error names the axis); then as
+    plan_joint_move.
+    """
+    platform, dt = _platform_and_dt(cfg_or_platform, dt)
+    return plan_joint_move(platform, q_start, platform.inverse(np.asarray(pose_goal, dtype=float)), dt)
+
+
+def plan_joint_move(
+    cfg_or_platform: CellConfig | PosePlatform, q_start, q_goal, dt: float | None = None
+) -> Plan:
+    """Jerk-limited move from rest at axis vector `q_start` to rest at axis vector `q_goal`.
+
     All axes start and stop together (Ruckig, time synchronization) and stay within the configured
     vmax, amax and jmax; the path in between is a straight-ish line in axis space, not in Cartesian
-    space (there is no corridor: the plan's `path` is its own FK). dt defaults to the config's cycle
-    (2 ms for a bare PosePlatform).
+    space (there is no corridor: the plan's `path` is its own FK), inside the box between the two
+    ends and so inside the limits of both. dt defaults to the config's cycle (2 ms for a bare
+    PosePlatform). The daemon's moves, the approach to a path and the rejoin after a fault use it.
     """
-    if isinstance(cfg_or_platform, CellConfig):
-        platform, dt = PosePlatform.from_config(cfg_or_platform), dt or cfg_or_platform.cycle_s
-    else:
-        platform, dt = cfg_or_platform, dt or 0.002
+    platform, dt = _platform_and_dt(cfg_or_platform, dt)
     q_start = np.asarray(q_start, dtype=float)
     if q_start.shape != (5,) or not np.isfinite(q_start).all():
         raise TrajectoryError(f"q_start must be 5 finite axis values, got {q_start!r}")
     platform.joints.check(q_start)
-    q_goal = platform.inverse(np.asarray(pose_goal, dtype=float))
+    q_goal = np.asarray(q_goal, dtype=float)
+    platform.joints.check(q_goal)
     limits = Limits.of(platform.joints)
     inp = InputParameter(5)
     inp.current_position = q_start.tolist()

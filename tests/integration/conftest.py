@@ -43,6 +43,8 @@ class UmlProxy(pytest.Item):
         outcome, text = results.get(self.inner, ("missing", "the test did not run inside UML"))
         if outcome == "passed":
             return
+        if outcome == "xfailed":
+            pytest.xfail(f"inside UML on vcan0: {text}")
         if outcome == "skipped" and not _required():
             pytest.skip(f"skipped inside UML: {text}")
         if outcome == "unavailable":

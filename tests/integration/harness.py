@@ -85,6 +85,8 @@ def _parse_junit(junit: Path, nodeids: list[str]) -> dict[str, tuple[str, str]]:
             el = case.find(tag)
             if el is not None:
                 outcome = {"failure": "failed", "error": "error", "skipped": "skipped"}[tag]
+                if tag == "skipped" and el.get("type") == "pytest.xfail":
+                    outcome = "xfailed"  # an expected failure, reported as such on the host
                 text = (el.get("message") or "") + ("\n" + el.text if el.text and tag != "skipped" else "")
                 break
         by_key[(case.get("classname", ""), case.get("name", ""))] = (outcome, text.strip())

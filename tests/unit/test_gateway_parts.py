@@ -17,7 +17,8 @@ from gateway.kinematics import PosePlatform
 from gateway.master.layout import LAYOUTS
 from gateway.messaging import MessageError
 from gateway.record import CYCLE_DTYPE, RunRecord, read_record
-from gateway.rt.motion import Playback, joint_move, stop_cycles
+from gateway.rt.motion import Playback, stop_cycles
+from gateway.trajectory import plan_joint_move
 from tools.cli.commands.candump import Decoder, read_log
 
 
@@ -73,7 +74,7 @@ def test_run_record_round_trip_and_crash_tolerance(cfg, tmp_path):
 
 def _plan(cfg, n=400):
     platform = PosePlatform.from_config(cfg)
-    return joint_move(platform, cfg, [0.0, 0.0, 0.0, 0.0, 0.0], [20.0, 5.0, 10.0, 8.0, 0.5]), n
+    return plan_joint_move(platform, [0.0, 0.0, 0.0, 0.0, 0.0], [20.0, 5.0, 10.0, 8.0, 0.5], cfg.cycle_s), n
 
 
 def test_pause_ramp_stops_on_the_path_without_a_step(cfg):
