@@ -9,15 +9,11 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
 
-from pydantic import ValidationError
-
-from gateway.config.loader import describe_validation_error
-from gateway.messaging import KeySpace, MessageError, encode
+from gateway.messaging import KeySpace, decode, encode
 from gateway.messaging.gateway import REQUESTS, VERBS, CommandReply, GatewayStatus
 
 from .gateway import Gateway
@@ -27,18 +23,7 @@ log = logging.getLogger(__name__)
 
 def parse_request(verb: str, payload: bytes | None):
     """The request model of `verb` from a query payload (empty = no arguments); MessageError if invalid."""
-    model = REQUESTS[verb]
-    text = bytes(payload or b"").strip()
-    try:
-        data = json.loads(text) if text else {}
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise MessageError(f"{verb}: payload is not JSON: {exc}") from None
-    if not isinstance(data, dict):
-        raise MessageError(f"{verb}: payload must be a JSON object, got {type(data).__name__}")
-    try:
-        return model.model_validate(data)
-    except ValidationError as exc:
-        raise MessageError(f"{verb}: {describe_validation_error(exc, model)}") from None
+    return decode(REQUESTS[verb], bytes(payload or b"").strip() or b"{}", name=verb)
 
 
 class ZenohService:

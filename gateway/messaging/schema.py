@@ -34,21 +34,23 @@ class Message(BaseModel):
     seq: Annotated[int, Field(ge=0)]
 
 
-M = TypeVar("M", bound=Message)
+M = TypeVar("M", bound=BaseModel)
 
 
-def decode(model: type[M], payload: bytes | bytearray | memoryview | str) -> M:
-    """Parse and validate a JSON payload as `model`; MessageError on anything else."""
+def decode(model: type[M], payload: bytes | bytearray | memoryview | str, name: str | None = None) -> M:
+    """Parse and validate a JSON payload as `model`; MessageError (prefixed `name`, default the
+    model's name) on anything else."""
+    name = name or model.__name__
     try:
         data = json.loads(bytes(payload) if not isinstance(payload, str) else payload)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise MessageError(f"{model.__name__}: payload is not JSON: {exc}") from None
+        raise MessageError(f"{name}: payload is not JSON: {exc}") from None
     if not isinstance(data, dict):
-        raise MessageError(f"{model.__name__}: payload must be a JSON object, got {type(data).__name__}")
+        raise MessageError(f"{name}: payload must be a JSON object, got {type(data).__name__}")
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        raise MessageError(f"{model.__name__}: {describe_validation_error(exc, model)}") from None
+        raise MessageError(f"{name}: {describe_validation_error(exc, model)}") from None
 
 
 def encode(message: Message) -> bytes:
