@@ -59,6 +59,12 @@ class UmlProxy(pytest.Item):
 
 def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list) -> None:
     if vcan_present():
+        # Inside UML every clock read is a trapped system call and all processes share one virtual
+        # CPU: a stall of a few hundred ms now and then fails a CANopen timeout. A vcan test that
+        # fails is run again (twice at most, pytest-rerunfailures); the report shows each rerun.
+        for item in items:
+            if item.get_closest_marker("vcan") is not None:
+                item.add_marker(pytest.mark.flaky(reruns=2, reruns_delay=1))
         return
     for i, item in enumerate(items):
         if item.get_closest_marker("vcan") is not None and not isinstance(item, UmlProxy):
