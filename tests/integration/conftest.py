@@ -131,8 +131,8 @@ def master(vcan_config):
         # Inside UML one virtual CPU serves the drives, the master and candump: timer hiccups of
         # 100-200 ms occur, so the library's sub-second state-machine timeouts are relaxed.
         node.TIMEOUT_CHECK_TPDO = 1.0
-        node.TIMEOUT_SWITCH_STATE_SINGLE = 2.0
-        node.TIMEOUT_SWITCH_STATE_FINAL = 4.0
+        node.TIMEOUT_SWITCH_STATE_SINGLE = 5.0
+        node.TIMEOUT_SWITCH_STATE_FINAL = 10.0
         node.TIMEOUT_RESET_FAULT = 1.0
         node.sdo.RESPONSE_TIMEOUT = 2.0
         net.add_node(node)
