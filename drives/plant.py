@@ -49,14 +49,18 @@ class CellPlant:
 
         Angles follow the vision contract: R = Rotation.from_euler('xyz', [roll, pitch, yaw]).
         """
-        T = self._Btrue_T_A @ pose_transforms(self.platform.forward(np.asarray(q, dtype=float)))
+        T = self._target_transform(q)
         rpy = Rotation.from_matrix(T[:3, :3]).as_euler("xyz", degrees=True)
         return np.concatenate([T[:3, 3], rpy])
 
     def error_to(self, q, goal_B) -> tuple[float, float]:
         """(distance mm, engine-axis angle deg) of the real target from a path pose [x, z, alpha] in B."""
-        T = self._Btrue_T_A @ pose_transforms(self.platform.forward(np.asarray(q, dtype=float)))
+        T = self._target_transform(q)
         G = path_transforms(np.atleast_2d(np.asarray(goal_B, dtype=float)))[0]
         distance = float(np.linalg.norm(T[:3, 3] - G[:3, 3]))
         cos = float(np.clip(T[:3, 0] @ G[:3, 0], -1.0, 1.0))
         return distance, float(np.degrees(np.arccos(cos)))
+
+    def _target_transform(self, q) -> np.ndarray:
+        """The real target frame in the real nacelle frame (4x4) for axes q."""
+        return self._Btrue_T_A @ pose_transforms(self.platform.forward(np.asarray(q, dtype=float)))
