@@ -49,6 +49,12 @@ MODE_PP, MODE_CSP = 1, 8
 FOREVER = 0xFFFF  # 0x2000:3 value that drops every TPDO
 
 NMT_OPERATIONAL, NMT_STOPPED = 5, 4
+# A SYNC that reaches the drive more than this long after the bus received it has many newer SYNCs
+# queued behind it: the simulator process was starved of CPU (a real drive never is). It skips the
+# TPDOs of such SYNCs, so an overloaded simulator drops feedback, as a master would see from a
+# failing drive, and catches up, instead of working through a growing backlog and answering every
+# controlword seconds late. Ordinary scheduling delays (a few cycles) stay well below it.
+STALE_SYNC_S = 0.1
 
 _ABORT_RANGE = 0x06090030  # value range of parameter exceeded
 _ABORT_MAPPING = 0x06040041  # object cannot be mapped to the PDO
@@ -101,6 +107,7 @@ class SimDrive:
         self.silenced = False
         self.sync_count = 0
         self.tpdo_sent = 0
+        self.stale_syncs = 0
         self.on_fault: Callable[[SimDrive, int], None] | None = None
 
     # ----- process state -------------------------------------------------------------------------
@@ -173,6 +180,7 @@ class SimDrive:
                 "tpdo_delay_ms": round(self.tpdo_delay_s * 1000),
                 "tpdo_drop": self.tpdo_drop,
                 "syncs": self.sync_count,
+                "stale_syncs": self.stale_syncs,
             }
 
     # ----- bus attachment and NMT ----------------------------------------------------------------
@@ -420,8 +428,11 @@ class SimDrive:
 
     def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
         with self.lock:
+            # The bus's receive timestamp is wall-clock time (python-can: kernel or time.time()).
+            stale = timestamp > 0 and time.time() - timestamp > STALE_SYNC_S
             now = time.monotonic()
             self.sync_count += 1
+            self.stale_syncs += stale
             self.last_sync = now
             if self._pending:
                 for pdo in self._sync_rpdos:
@@ -429,7 +440,7 @@ class SimDrive:
                         self._apply(pdo)
                 self._pending.clear()
             if self.node.nmt._state == NMT_OPERATIONAL and not self.silenced:
-                self._send_tpdos()
+                self._send_tpdos(send=not stale)
             # CSP interpolation runs on the SYNC clock: every SYNC is one communication cycle period.
             self._advance(self._period(), now)
 
@@ -437,13 +448,18 @@ class SimDrive:
         us = self._p[(0x1006, 0)]
         return us * 1e-6 if us > 0 else self.cycle_s
 
-    def _send_tpdos(self) -> None:
-        """TPDOs sample the state at the SYNC, before the model integrates the following period."""
+    def _send_tpdos(self, send: bool = True) -> None:
+        """TPDOs sample the state at the SYNC, before the model integrates the following period.
+
+        `send` False (a stale SYNC) keeps the every-n-th-SYNC counts running and sends nothing.
+        """
         for plan in self._tpdos:
             plan.count += 1
             if plan.every and plan.count < plan.every:
                 continue
             plan.count = 0
+            if not send:
+                continue
             pdo = plan.pdo
             for var in pdo.map:
                 if var.length:

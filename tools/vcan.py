@@ -14,6 +14,7 @@ Exit 124 on timeout; 125 when the harness itself cannot run (with the reason on 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import os
 import platform
@@ -60,6 +61,18 @@ sh {job} >{out} 2>{err} </dev/null; echo "JOB_RC=$?" >{rc}.tmp; mv {rc}.tmp {rc}
 echo "JOB_RC=$(cat {rc})"
 poweroff -f
 """
+
+
+def _prepare_uml() -> None:
+    """preexec_fn for UML: the seccomp filter below, and a raised scheduling priority.
+
+    Everything inside UML (drives, master, candump, the guest kernel) shares one host thread of
+    CPU; when other jobs load the host, the guest's CANopen timing falls apart. Root may raise the
+    priority (nice -10); others keep the default.
+    """
+    with contextlib.suppress(PermissionError):
+        os.nice(-10)
+    _no_xstate_ptrace()
 
 
 def _no_xstate_ptrace() -> None:
@@ -216,7 +229,7 @@ def run(
             stderr=subprocess.STDOUT,
             env=uml_env,
             start_new_session=True,
-            preexec_fn=_no_xstate_ptrace,
+            preexec_fn=_prepare_uml,
         )
         try:
             console, _ = proc.communicate(timeout=timeout)

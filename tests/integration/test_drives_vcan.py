@@ -69,12 +69,6 @@ def test_bootup_heartbeat_period_and_nmt(candump, start_drives, master, vcan_con
 CYCLE_S = 0.008
 
 
-# Known weakness (issue 4 stays open): in some UML runs BaseNode402's re-enable after a disable
-# times out (the drive's statusword does not reach OPERATION ENABLED within 10 s) and reruns fail
-# the same way; other runs pass. Kept running in CI, reported as xfail/xpass until it is found.
-REENABLE_IN_UML = pytest.mark.xfail(strict=False, reason="BaseNode402 re-enable times out in some UML runs")
-
-
 def _start_cyclic(master, names=None):
     """SYNC and every selected axis's RPDO1 (controlword + target) at the 8 ms cycle, NMT operational."""
     nodes = [master.axes[n] for n in (names or master.axes)]
@@ -97,7 +91,6 @@ def _emcys(frames, node):
     ]
 
 
-@REENABLE_IN_UML
 def test_basenode402_enable_quick_stop_and_fault_reset(candump, drives_process, master):
     nodes = _start_cyclic(master)
     for node in nodes:
@@ -327,7 +320,6 @@ def test_fault_injection_silence_drop_and_delay(candump, start_drives, master):
     assert all(b - a >= 0.025 for a, b in zip(t1[-10:], t4[-10:]))
 
 
-@REENABLE_IN_UML
 def test_candump_shows_every_service_cob_id(candump, start_drives, master):
     drives = start_drives()
     nodes = _start_cyclic(master)

@@ -15,6 +15,7 @@ import canopen
 import pytest
 
 from drives import DriveSet, State, eds_path
+from drives.drive import STALE_SYNC_S
 from gateway.config import load_config
 
 _channels = itertools.count()
@@ -123,6 +124,22 @@ def test_tpdos_go_out_on_sync_only_in_operational_and_per_transmission_type(cell
     with pytest.raises(canopen.SdoCommunicationError):
         node.sdo.RESPONSE_TIMEOUT = 0.1
         node.sdo[0x1000].raw  # noqa: B018
+
+
+def test_a_starved_drive_skips_the_tpdos_of_stale_syncs_and_answers_fresh_ones(cell):
+    master = cell[2]
+    drive = cell[1]["X"]
+    master.nodes["X"].nmt.state = "OPERATIONAL"
+    syncs = drive.sync_count
+    with drive.lock:  # the drive gets no CPU while five SYNCs queue up
+        master.clear()
+        for _ in range(5):
+            master.net.sync.transmit()
+        time.sleep(STALE_SYNC_S + 0.02)
+    time.sleep(0.02)
+    assert 0x181 not in master.ids() and drive.stale_syncs == 5  # counted, not answered late
+    master.sync()
+    assert master.ids().count(0x181) == 1 and drive.sync_count == syncs + 6
 
 
 def test_synchronous_rpdo_acts_at_the_next_sync(cell):
