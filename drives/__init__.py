@@ -6,7 +6,7 @@
 
 from .cia402 import State, StateMachine
 from .drive import ERROR_NAMES, SimDrive
-from .driveset import DriveSet, eds_path, open_bus
+from .driveset import DriveSet, eds_path
 from .motor import Motor, Profile
 
 __all__ = [
@@ -18,5 +18,4 @@ __all__ = [
     "State",
     "StateMachine",
     "eds_path",
-    "open_bus",
 ]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 from pathlib import Path
@@ -11,6 +10,7 @@ from pathlib import Path
 import can
 import canopen
 
+from gateway.canbus import open_bus
 from gateway.config import AXIS_NAMES, PROJECT_CONFIG_DIR, CellConfig
 
 from .drive import FOREVER, SimDrive
@@ -24,34 +24,6 @@ def eds_path(cfg: CellConfig) -> Path:
     if not path.exists():
         raise ValueError(f"drives.eds: no such EDS file: {path}")
     return path
-
-
-def open_bus(cfg: CellConfig) -> can.BusABC:
-    """A python-can bus for the config's `can:` section (ValueError naming it if it cannot be opened)."""
-    try:
-        bus = can.Bus(interface=cfg.can.interface, channel=cfg.can.channel)
-    except (OSError, can.CanError) as exc:
-        why = getattr(exc, "strerror", None) or str(exc)
-        raise ValueError(f"can: cannot open {cfg.can.interface}:{cfg.can.channel}: {why}") from None
-    enlarge_receive_buffer(bus)
-    return bus
-
-
-def enlarge_receive_buffer(bus: can.BusABC, size: int = 4 << 20) -> None:
-    """Give a SocketCAN socket a large receive buffer, so a process that stalls for a moment (one
-    shared CPU inside UML) queues a second of frames instead of dropping SDO requests or SYNCs."""
-    sock = getattr(bus, "socket", None)
-    if sock is None:
-        return  # not SocketCAN (the virtual bus queues without limit)
-    for option in (_SO_RCVBUFFORCE, socket.SO_RCVBUF):  # FORCE passes rmem_max where permitted
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, option, size)
-            return
-        except OSError:
-            continue
-
-
-_SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 
 
 class DriveSet:
@@ -94,7 +66,7 @@ class DriveSet:
     def start(self) -> DriveSet:
         """Connect, boot every node (boot-up message, heartbeat) and start the drives' clock."""
         if self.bus is None:
-            self.bus = open_bus(self.cfg)
+            self.bus = open_bus(self.cfg.can)
         self.network = canopen.Network(self.bus)
         self.network.NOTIFIER_CYCLE = 0.1  # the receive thread notices stop() within 0.1 s
         self.network.connect()

@@ -256,12 +256,27 @@ class Gateway:
         off = [lk for lk in master.links if lk in lost or lk.state != "OPERATION ENABLED"]
         master.enable(off)
         self._wait(lambda: all(loop.enabled), 1.0, "the loop to see every drive enabled")
+        self._require_feedback()
         loop.clear_fault()
         return {
             "state": loop.state,
             "recovered": [lk.axis for lk in lost],
             "re_enabled": [lk.axis for lk in off],
         }
+
+    def _require_feedback(self, fresh_cycles: int = 2) -> None:
+        """Every drive's position TPDO is current, within a heartbeat timeout: a node that fell
+        silent is not back merely because its heartbeat is not overdue yet (MasterError if not)."""
+        master = self.master
+        timeout = self.cfg.gateway.heartbeat_timeout_ms / 1000
+        deadline = time.monotonic() + timeout
+        while stale := [lk for lk in master.links if master.sync_count - lk.feedback_sync > fresh_cycles]:
+            if time.monotonic() > deadline:
+                names = ", ".join(lk.label for lk in stale)
+                raise MasterError(
+                    f"reset: no position feedback from {names} within {timeout:g} s; the fault stays"
+                )
+            time.sleep(0.002)
 
     # -- status ------------------------------------------------------------------------------
     def status(self) -> dict:

@@ -29,6 +29,7 @@ import can
 import canopen
 from canopen.profiles.p402 import BaseNode402, State402
 
+from gateway.canbus import open_bus
 from gateway.config import AXIS_NAMES, CellConfig
 
 from .layout import CONTROLWORD, LAYOUTS, PdoLayout
@@ -132,9 +133,8 @@ class Master:
     # -- lifecycle ---------------------------------------------------------------------------
     def open(self) -> Master:
         """Connect the bus and create the nodes from the EDS."""
-        c = self.cfg.can
         if self._bus is None:
-            self._bus = can.Bus(interface=c.interface, channel=c.channel, receive_own_messages=False)
+            self._bus = open_bus(self.cfg.can)
         self.network.bus = self._bus
         self.network.connect()
         eds = str(self.cfg.resolve(self.cfg.drives.eds))
@@ -411,3 +411,9 @@ class Master:
         for pdo_map in node.tpdo.map.values():
             if pdo_map.enabled:
                 pdo_map.add_callback(callback)
+        # canopen subscribes RPDO maps for reception too. A master never takes its RPDOs' content
+        # from the bus: where the bus echoes a process's own frames (udp_multicast), the echo of the
+        # last cycle's frame would overwrite a controlword just set, and the drive never sees it.
+        for pdo_map in node.rpdo.map.values():
+            if pdo_map.on_message in self.network.subscribers.get(pdo_map.cob_id, ()):
+                self.network.unsubscribe(pdo_map.cob_id, pdo_map.on_message)

@@ -25,15 +25,18 @@ class CycleStats:
         self.missed = 0
         self.overruns = 0
         self.consecutive_overruns = 0
-        self._cpu0 = self._cpu1 = time.thread_time_ns()
-        self._wall0 = self._wall1 = time.monotonic_ns()
+        self._cpu0 = self._cpu1 = 0  # thread CPU time is per thread: sampled from the first record()
+        self._wall0 = self._wall1 = 0
 
     def record(self, jitter_ns: int, busy_ns: int) -> None:
         i = self.cycles % len(self._jitter)
         self._jitter[i] = jitter_ns
         self._busy[i] = busy_ns
         self.cycles += 1
-        if not self.cycles & 0xFF:  # thread CPU time of the loop thread, sampled from that thread
+        if self.cycles == 1:
+            self._cpu0 = self._cpu1 = time.thread_time_ns()
+            self._wall0 = self._wall1 = time.monotonic_ns()
+        elif not self.cycles & 0xFF:  # thread CPU time of the loop thread, sampled from that thread
             self._cpu1 = time.thread_time_ns()
             self._wall1 = time.monotonic_ns()
 

@@ -119,7 +119,7 @@ def master(vcan_config):
     from canopen.profiles.p402 import BaseNode402
 
     from drives import eds_path
-    from drives.driveset import enlarge_receive_buffer
+    from gateway.canbus import enlarge_receive_buffer
 
     net = canopen.Network()
     net.connect(interface="socketcan", channel="vcan0")

@@ -4,10 +4,8 @@
 cycle; the tests command the daemon over Zenoh (the CLI and a client session) and check the bus
 from a `candump -L` capture. Timeouts are relaxed for UML's single virtual CPU (timer hiccups of
 100-600 ms occur there): heartbeat timeout 1 s, drives' SYNC loss after 50 periods, following-error
-windows ten times and vmax a third of the default cell's (the drives process integrates its
-motors in wall time, capped per SYNC, so a UML stall leaves it hundreds of ms behind), with
-gateway.end_tolerance 0.05 so a job still completes only within half of the default cell's window
-of its planned end.
+windows ten times and vmax a third of the default cell's, with gateway.end_tolerance 0.05 so a job
+still completes only within half of the default cell's window of its planned end.
 """
 
 from __future__ import annotations
@@ -42,12 +40,6 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-# Known weakness (issue 5 stays open): inside UML the daemon (16 ms cycle) and the drives process share
-# one virtual CPU whose clock reads are trapped system calls; the daemon then misses RPDO cycles and
-# the fault-recovery sequences time out in some runs. Kept running in CI, reported as xfail/xpass.
-UML_TIMING = pytest.mark.xfail(strict=False, reason="daemon timing inside UML is not reliable yet")
-
-
 @pytest.fixture
 def cell(tmp_path):
     """(config path, short path file, drives process, client) with the daemon ready on vcan0."""
@@ -63,8 +55,8 @@ def cell(tmp_path):
     (tmp_path / "zenoh.json5").write_text("{transport: {shared_memory: {enabled: false}}}\n")
     data["zenoh"]["config_file"] = str(tmp_path / "zenoh.json5")
     data["trajectory"]["path"] = str(PROJECT_CONFIG_DIR / "standard_path.csv")
-    # step_tolerance: the simulated drives check target steps against the wall time since their last
-    # SYNC, which a UML stall shrinks to nothing when two SYNCs are processed back to back
+    # step_tolerance: a cycle whose RPDO missed its SYNC (a UML stall) brings the next target two or
+    # more cycles' travel ahead, which the drive would otherwise refuse as a step beyond vmax
     data["drives"] = {
         "eds": str(PROJECT_CONFIG_DIR / "drive.eds"),
         "sync_loss_periods": 50,
@@ -80,6 +72,9 @@ def cell(tmp_path):
         "overrun_limit": 50,
         "end_tolerance": 0.05,
         "status_hz": 10.0,
+        # As deployed: the loop and its CAN threads SCHED_FIFO (here inside UML's own scheduler), so
+        # the tests' CLI processes and candump sharing the one virtual CPU do not delay the RPDOs.
+        "rt_priority": 50,
     }
     cfg_path = tmp_path / "cell.yaml"
     cfg_path.write_text(yaml.safe_dump(data))
@@ -136,7 +131,6 @@ def _check_end(cfg_path, short, status) -> None:
         assert abs(status.axes[name].actual - end[i]) <= tol[i], f"{name} ends off the plan end"
 
 
-@UML_TIMING
 def test_job_streams_sync_and_every_rpdo_every_cycle(candump, cell):
     cfg_path, short, _, client = cell
     cfg = load_config(cfg_path)
@@ -183,7 +177,6 @@ def test_job_streams_sync_and_every_rpdo_every_cycle(candump, cell):
     ).all()
 
 
-@UML_TIMING
 def test_silenced_drive_stops_all_axes_and_resume_after_reset_completes(candump, cell):
     cfg_path, short, drives, client = cell
     client.command("start", path=str(short))
@@ -201,11 +194,10 @@ def test_silenced_drive_stops_all_axes_and_resume_after_reset_completes(candump,
     assert client.command("reset")["state"] == "PAUSED"
     client.command("resume")
     status = _wait_status(client, lambda s: s.job.state in ("completed", "aborted", "faulted"), timeout=240)
-    assert status.job.state == "completed"
+    assert status.job.state == "completed", status.fault
     _check_end(cfg_path, short, status)
 
 
-@UML_TIMING
 def test_emcy_stops_job_with_cause_and_resume_after_reset_completes(cell):
     cfg_path, short, drives, client = cell
     client.command("start", path=str(short))
@@ -219,7 +211,7 @@ def test_emcy_stops_job_with_cause_and_resume_after_reset_completes(cell):
     assert result["state"] == "PAUSED" and "B1" in result["re_enabled"]
     client.command("resume")
     status = _wait_status(client, lambda s: s.job.state in ("completed", "aborted", "faulted"), timeout=240)
-    assert status.job.state == "completed"
+    assert status.job.state == "completed", status.fault
     _check_end(cfg_path, short, status)
 
 

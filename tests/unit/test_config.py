@@ -96,7 +96,10 @@ def test_unknown_key_in_list_item_section():
         ),
         ({"target__ring_edges_mm": [10.0, 30.0, 20.0]}, "target.ring_edges_mm: must be increasing"),
         ({"axes__X__max": float("nan")}, "axes.X.max: Input should be a finite number"),
-        ({"can__interface": "pcan"}, "can.interface: Input should be 'virtual' or 'socketcan'"),
+        (
+            {"can__interface": "pcan"},
+            "can.interface: Input should be 'virtual', 'socketcan' or 'udp_multicast'",
+        ),
         ({"cycle_ms": 0.1}, "cycle_ms: Input should be greater than or equal to 0.5"),
     ],
 )

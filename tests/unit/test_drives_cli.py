@@ -62,3 +62,45 @@ def test_process_ready_control_and_sigterm():
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=10) == 0
     assert proc.stderr.read() == ""
+
+
+def test_udp_multicast_is_refused_outside_a_loopback_only_namespace(capsys):
+    from gateway.canbus import foreign_interfaces
+
+    if not foreign_interfaces():
+        pytest.skip("this process already runs in a loopback-only network namespace")
+    assert main(["drives", "--bus", "udp_multicast:239.74.163.2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "udp_multicast runs only in a network namespace with loopback alone" in err and "\n" not in err
+
+
+_SDO_OVER_MULTICAST = """
+import subprocess, sys, canopen
+from gateway.canbus import open_bus
+from gateway.config.bus import CanConfig
+cfg = CanConfig(interface="udp_multicast", channel="239.74.163.2")
+drives = subprocess.Popen([sys.executable, "-m", "tools.cli.main", "drives", "--bus", "udp_multicast:239.74.163.2"],
+                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+assert drives.stdout.readline().startswith('{"ready": true')
+net = canopen.Network(open_bus(cfg)); net.connect()
+node = net.add_node(5, "config/drive.eds")
+print(hex(node.sdo[0x1000].raw), node.sdo[0x1018][4].raw)
+net.disconnect(); drives.terminate(); sys.exit(drives.wait(10))
+"""
+
+
+def test_drives_process_answers_sdo_over_udp_multicast_in_a_private_namespace():
+    from tools import netns
+
+    if netns.run(["true"]) != 0:
+        pytest.skip("no loopback-only network namespace here (needs root or user namespaces)")
+    out = subprocess.run(
+        netns.command([sys.executable, "-c", _SDO_OVER_MULTICAST]),
+        cwd=REPO,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["0x20192", "5"]

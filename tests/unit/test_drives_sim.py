@@ -185,6 +185,18 @@ def test_remap_over_sdo_is_reread_and_bad_mappings_are_refused(cell):
     assert drive.snapshot()["state"] == "SWITCH ON DISABLED"
 
 
+def _sync_and_wait(master, drive, timeout: float = 2.0) -> None:
+    """One SYNC, then wait until the drive has run its cycle (not a fixed sleep: the machine may stall)."""
+    count = drive.sync_count
+    master.net.sync.transmit()
+    deadline = time.monotonic() + timeout
+    while drive.sync_count == count:
+        assert time.monotonic() < deadline, "the drive did not process the SYNC"
+        time.sleep(0.0005)
+    with drive.lock:  # held through the whole SYNC handling: the cycle is complete
+        pass
+
+
 def test_csp_following_and_quantized_settling(cell):
     _, drives, master = cell
     node, drive = master.nodes["X"], drives["X"]
@@ -201,8 +213,7 @@ def test_csp_following_and_quantized_settling(cell):
         position += velocity * CYCLE_MS / 1000
         node.rpdo[1]["Target position"].raw = round(position)
         node.rpdo[1].transmit()
-        master.net.sync.transmit()
-        time.sleep(0.003)
+        _sync_and_wait(master, drive)
         lags.append(drive.following_error)
     expected = speed * CYCLE_MS / 1000 * a / (1 - a)
     assert max(abs(fe - expected) for fe in lags[100:]) <= 3

@@ -225,6 +225,19 @@ def test_silenced_drive_stops_all_axes_within_heartbeat_timeout(cell):
     assert loop.job.state == "completed"
 
 
+def test_reset_refuses_while_a_drive_sends_heartbeats_but_no_position_feedback(cell):
+    cfg, drives, gw = cell(gateway={"feedback_loss_cycles": 20, "heartbeat_timeout_ms": 300.0})
+    loop = gw.loop
+    assert drives.control("drop 4 all").startswith("ok")  # B2: heartbeat on, TPDOs dropped
+    wait_for(lambda: loop.state == "FAULT")
+    assert loop.fault.kind == "feedback" and loop.fault.axis == "B2"
+    with pytest.raises(MasterError, match=r"no position feedback from node 4 \(B2\)"):
+        gw.reset()
+    assert loop.state == "FAULT"
+    assert drives.control("drop 4 off").startswith("ok")
+    assert gw.reset()["state"] == "IDLE"
+
+
 def test_following_error_beyond_gateway_window_faults(cell):
     cfg, _drives, gw = cell()
     loop = gw.loop

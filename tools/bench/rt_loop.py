@@ -1,13 +1,17 @@
 """Benchmark of the gateway's real-time loop: master, PDO traffic and SYNC for five axes, on the host.
 
-    python tools/bench/rt_loop.py [--seconds N] [--rt-priority P]
+    python tools/bench/rt_loop.py [--seconds N] [--rt-priority P] [--drives process|thread]
 
-For each cycle (2 ms, then 1 ms) the simulated drives run in this process on python-can's virtual
-bus; the gateway's own Master and RtLoop boot, configure and enable them, then stream a slow
-sinusoid on every axis for N seconds (default 60). Prints one JSON object:
+For each cycle (2 ms, then 1 ms) the gateway's own Master and RtLoop boot, configure and enable the
+simulated drives, then stream moves back and forth on every axis for N seconds (default 60). The drives
+run as a separate `cellgate drives` process on python-can's udp_multicast bus, inside a network
+namespace that holds loopback alone (tools/netns.py; the benchmark re-executes itself there), as
+they would on a real bus: their Python work does not compete for the loop's GIL. `--drives
+thread` (or where no namespace can be made) puts them in this process on the virtual bus.
+Prints one JSON object:
 
     {"2ms": {"jitter_us": {"p50", "p99", "max"}, "late": N, "missed": N, "cpu_share": x, ...},
-     "1ms": {...}, "scheduling": "..."}
+     "1ms": {...}, "drives": "..."}
 
 jitter: |SYNC send time - its ideal time|; late: cycles whose RPDOs were not all written by their
 SYNC's ideal time; missed: cycle slots without a SYNC; cpu_share: the loop thread's CPU time over
@@ -19,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import threading
 import time
@@ -27,48 +32,76 @@ from pathlib import Path
 import can
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
 
 from drives.driveset import DriveSet
 from gateway.busload import bus_load
+from gateway.canbus import foreign_interfaces
 from gateway.config import AXIS_NAMES, load_config
 from gateway.kinematics import PosePlatform
-from gateway.master import Master
+from gateway.master import Master, MasterError
 from gateway.master.layout import LAYOUTS
 from gateway.rt.clock import set_threads_realtime
 from gateway.rt.loop import Job, RtLoop
-from gateway.rt.motion import JointMove
 from gateway.rt.stats import CycleStats
+from gateway.trajectory import Plan, plan_joint_move
+from tools import netns
+
+GROUP = "239.74.163.2"  # the udp_multicast channel (python-can's default IPv4 group)
+SYNC_LOSS_PERIODS = 1000
 
 
-def sinusoid(cfg, platform: PosePlatform, seconds: float) -> JointMove:
-    """A slow sine on every axis around a mid-travel point, within a tenth of each axis's vmax."""
-    n = round(seconds / cfg.cycle_s) + 1
-    t = np.arange(n) * cfg.cycle_s
+def back_and_forth(cfg, q_start, seconds: float) -> list[Plan]:
+    """Jerk-limited rest-to-rest moves between two mid-travel points, for at least `seconds`."""
     vmax = np.array([cfg.axes[a].vmax for a in AXIS_NAMES])
-    period = 4.0
-    amp = 0.1 * vmax * period / (2 * np.pi)
-    q = amp * (1 - np.cos(2 * np.pi * t[:, None] / period))
-    q = q + np.array([100.0, 0.0, 50.0, 50.0, 0.0]) * np.minimum(1.0, t[:, None] / 2.0) ** 2
-    return JointMove(cfg.cycle_s, q, platform.forward(q))
+    a = np.array([100.0, 0.0, 50.0, 50.0, 0.0])
+    b = a + 0.25 * vmax  # a quarter of a second's travel at vmax on every axis
+    phases = [plan_joint_move(cfg, q_start, a)]
+    while sum(p.duration for p in phases) < seconds:
+        phases.append(plan_joint_move(cfg, *((a, b) if len(phases) % 2 else (b, a))))
+    return phases
 
 
-def run(cycle_ms: float, seconds: float, rt_priority: int) -> dict:
-    channel = f"bench-{cycle_ms}"
+def start_drives(cfg, in_process: bool):
+    """The simulated drives: a DriveSet here, or a `cellgate drives` process (returns its Popen)."""
+    if in_process:
+        return DriveSet(cfg, can.Bus(interface="virtual", channel=cfg.can.channel)).start()
+    cmd = [sys.executable, "-m", "tools.cli.main", "drives", "--bus", f"udp_multicast:{GROUP}"]
+    cmd += ["--cycle-ms", f"{cfg.cycle_ms:g}", "--sync-loss-periods", str(SYNC_LOSS_PERIODS)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    if not proc.stdout.readline().startswith('{"ready": true'):
+        proc.kill()
+        raise RuntimeError("cellgate drives did not become ready")
+    return proc
+
+
+def stop_drives(drives) -> None:
+    if isinstance(drives, DriveSet):
+        drives.stop()
+    else:
+        drives.terminate()
+        drives.wait(timeout=10)
+
+
+def run(cycle_ms: float, seconds: float, rt_priority: int, in_process: bool) -> dict:
     cfg = load_config(
         overrides={
             "cycle_ms": cycle_ms,
-            "can": {"channel": channel},
+            "can": {"interface": "virtual", "channel": f"bench-{cycle_ms}"}
+            if in_process
+            else {"interface": "udp_multicast", "channel": GROUP},
             "gateway": {
                 "rt_priority": rt_priority,
                 "overrun_limit": 1000000,
                 "feedback_loss_cycles": 1000000,
+                "enable_timeout_s": 2.0,  # the benchmark measures the cycle, not the enable latency
             },
-            "drives": {"sync_loss_periods": 1000},
+            "drives": {"sync_loss_periods": SYNC_LOSS_PERIODS},
         }
     )
-    drives = DriveSet(cfg, can.Bus(interface="virtual", channel=channel)).start()
-    master = Master(cfg, can.Bus(interface="virtual", channel=channel)).open()
+    drives = start_drives(cfg, in_process)
+    master = Master(cfg).open()
     try:
         master.boot()
         master.configure()
@@ -77,13 +110,17 @@ def run(cycle_ms: float, seconds: float, rt_priority: int) -> dict:
         loop = RtLoop(cfg, master)
         thread = threading.Thread(target=loop.run, name="rt-loop")
         thread.start()
-        master.enable()
+        if rt_priority > 0:  # the CAN threads just below the loop, as the daemon does
+            set_threads_realtime(max(1, rt_priority - 1), skip={thread.native_id})
+        try:
+            master.enable()
+        except MasterError as exc:
+            loop.stop()
+            thread.join()
+            return {"error": str(exc)}
         while loop.state != "IDLE":
             time.sleep(0.01)
-        if rt_priority > 0:
-            set_threads_realtime(max(1, rt_priority - 1), skip={thread.native_id})
-        plan = sinusoid(cfg, loop.platform, seconds + 1.0)
-        loop.start_job(Job("bench", [plan], id=1))
+        loop.start_job(Job("bench", back_and_forth(cfg, loop.current_q(), seconds + 1.0), id=1))
         time.sleep(0.5)
         loop.stats = CycleStats(capacity=int(seconds / cfg.cycle_s) + 1000)
         time.sleep(seconds)
@@ -92,7 +129,7 @@ def run(cycle_ms: float, seconds: float, rt_priority: int) -> dict:
         thread.join()
     finally:
         master.close()
-        drives.stop()
+        stop_drives(drives)
     load = bus_load(LAYOUTS[cfg.gateway.pdo_layout], 5, cycle_ms, cfg.can.bitrate)
     return {
         "jitter_us": {k: round(v, 2) for k, v in summary["jitter_us"].items()},
@@ -115,8 +152,29 @@ def main() -> None:
     parser.add_argument(
         "--rt-priority", type=int, default=50, help="SCHED_FIFO priority, 0 = off (default 50)"
     )
+    parser.add_argument(
+        "--drives",
+        choices=("process", "thread"),
+        default="process",
+        help="simulated drives in their own process on udp_multicast (default) or in this one",
+    )
+    parser.add_argument(
+        "--cycle-ms", type=float, nargs="+", default=[2.0, 1.0], help="cycle times to run, ms (default 2 1)"
+    )
     args = parser.parse_args()
-    out = {f"{c:g}ms": run(c, args.seconds, args.rt_priority) for c in (2.0, 1.0)}
+    how = "in this process, on the virtual bus"
+    if args.drives == "process":
+        if foreign_interfaces():  # not inside the loopback-only namespace yet: go there
+            if netns.run(["true"]) != 0:
+                print("rt_loop: no loopback-only network namespace here; drives in-process", file=sys.stderr)
+                args.drives = "thread"
+            else:
+                sys.exit(netns.run([sys.executable, __file__, *sys.argv[1:]], cwd=ROOT))
+        else:
+            how = "separate process, udp_multicast on loopback (private network namespace)"
+    in_process = args.drives == "thread"
+    out = {f"{c:g}ms": run(c, args.seconds, args.rt_priority, in_process) for c in args.cycle_ms}
+    out["drives"] = how
     print(json.dumps(out))
 
 

@@ -209,9 +209,9 @@ def read_log(path: str) -> Iterator[tuple[float, str, int, bytes]]:
 
 
 def live(cfg) -> Iterator[tuple[float, str, int, bytes]]:
-    import can
+    from gateway.canbus import open_bus
 
-    bus = can.Bus(interface=cfg.can.interface, channel=cfg.can.channel)
+    bus = open_bus(cfg.can)
     try:
         while True:
             msg = bus.recv(1.0)

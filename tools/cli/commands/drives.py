@@ -14,14 +14,16 @@ import signal
 import sys
 import threading
 
+from gateway.config.bus import BUS_INTERFACES
+
 from ..common import CliError, add_config, config_of, integer
 
 
 def _bus(text: str) -> tuple[str, str]:
     iface, sep, channel = text.partition(":")
-    if not sep or iface not in ("virtual", "socketcan") or not channel:
+    if not sep or iface not in BUS_INTERFACES or not channel:
         raise argparse.ArgumentTypeError(
-            f"--bus takes INTERFACE:CHANNEL (virtual or socketcan), not {text!r}"
+            f"--bus takes INTERFACE:CHANNEL ({', '.join(BUS_INTERFACES)}), not {text!r}"
         )
     return iface, channel
 

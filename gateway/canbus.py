@@ -1,0 +1,56 @@
+"""Opening the configured CAN bus: one place for every user (master, simulated drives, candump).
+
+Interfaces (`can.interface`):
+- `virtual`: python-can's in-process bus, the embedded default.
+- `socketcan`: Linux SocketCAN (vcan0, can0).
+- `udp_multicast`: python-can's bus between processes on one host without SocketCAN. Its frames
+  are IPv4 multicast datagrams, which would leave the machine on any real interface, so it opens
+  only inside a network namespace that holds loopback alone (`python tools/netns.py -- CMD`).
+"""
+
+from __future__ import annotations
+
+import socket
+
+import can
+
+from gateway.config.bus import CanConfig
+
+_SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+
+
+def open_bus(cfg: CanConfig) -> can.BusABC:
+    """A python-can bus for the `can:` section; ValueError naming the section if it cannot be opened."""
+    if cfg.interface == "udp_multicast":
+        others = foreign_interfaces()
+        if others:
+            raise ValueError(
+                "can: udp_multicast runs only in a network namespace with loopback alone (its multicast "
+                f"would leave the machine through {', '.join(others)}); run under `python tools/netns.py --`"
+            )
+    try:
+        bus = can.Bus(interface=cfg.interface, channel=cfg.channel)
+    except (OSError, can.CanError, ImportError) as exc:
+        why = getattr(exc, "strerror", None) or str(exc)
+        raise ValueError(f"can: cannot open {cfg.interface}:{cfg.channel}: {why}") from None
+    enlarge_receive_buffer(bus)
+    return bus
+
+
+def foreign_interfaces() -> list[str]:
+    """Network interfaces of this process's namespace other than loopback."""
+    return [name for _, name in socket.if_nameindex() if name != "lo"]
+
+
+def enlarge_receive_buffer(bus: can.BusABC, size: int = 4 << 20) -> None:
+    """Give a SocketCAN socket a large receive buffer, so a process that stalls for a moment (one
+    shared CPU inside UML) queues a second of frames instead of dropping SDO requests or SYNCs."""
+    sock = getattr(bus, "socket", None)
+    if sock is None:
+        return  # not SocketCAN (the virtual bus queues without limit)
+    for option in (_SO_RCVBUFFORCE, socket.SO_RCVBUF):  # FORCE passes rmem_max where permitted
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, size)
+            return
+        except OSError:
+            continue
