@@ -70,7 +70,7 @@ class TpdoPlan:
     """One enabled TPDO: its canopen map (layout from the dictionary) and SYNC bookkeeping."""
 
     pdo: canopen.pdo.PdoMap
-    every: int  # transmission type 1..240: every n-th SYNC; 0: on SYNC when changed
+    every: int  # transmission type 1..240: every n-th SYNC; 0: on SYNC when changed; -1: event-driven
     count: int = 0
     last: bytes = b""
 
@@ -93,6 +93,7 @@ class SimDrive:
         self.network: canopen.Network | None = None
         self._p: dict[tuple[int, int], int] = {}  # decoded parameters, kept in step with the store
         self._tpdos: list[TpdoPlan] = []
+        self._event_tpdos: list[TpdoPlan] = []  # transmission type 254/255: sent when they change
         self._sync_rpdos: list[canopen.pdo.PdoMap] = []
         self._pending: set[int] = set()  # COB-IDs of synchronous RPDOs received since the last SYNC
         self._sync_cob: int | None = None
@@ -403,6 +404,9 @@ class SimDrive:
         self._tpdos = [
             TpdoPlan(p, p.trans_type) for p in self.node.tpdo.values() if p.enabled and p.trans_type <= 240
         ]
+        self._event_tpdos = [
+            TpdoPlan(p, -1) for p in self.node.tpdo.values() if p.enabled and p.trans_type >= 254
+        ]
         self._pending.clear()
 
     # ----- RPDO, SYNC and the cycle ------------------------------------------------------------------
@@ -416,6 +420,7 @@ class SimDrive:
         else:
             with self.lock:
                 self._apply(pdo)
+                self._send_events()
 
     def _apply(self, pdo: canopen.pdo.PdoMap) -> None:
         """Write a received PDO's mapped values into the dictionary (through the write handlers)."""
@@ -443,6 +448,7 @@ class SimDrive:
                 self._send_tpdos(send=not stale)
             # CSP interpolation runs on the SYNC clock: every SYNC is one communication cycle period.
             self._advance(self._period(), now)
+            self._send_events()
 
     def _period(self) -> float:
         us = self._p[(0x1006, 0)]
@@ -460,23 +466,41 @@ class SimDrive:
             plan.count = 0
             if not send:
                 continue
-            pdo = plan.pdo
-            for var in pdo.map:
-                if var.length:
-                    var.set_data(self.node.get_data(var.index, var.subindex))
-            frame = bytes(pdo.data)
+            frame = self._sample(plan.pdo)
             if plan.every == 0 and frame == plan.last:
                 continue  # acyclic synchronous: only when changed
             plan.last = frame
-            if self.tpdo_drop:
-                if self.tpdo_drop != FOREVER:
-                    self.tpdo_drop -= 1
+            self._transmit(plan.pdo.cob_id, frame)
+
+    def _send_events(self) -> None:
+        """Event-driven TPDOs (254/255) go out when their content changes (and on entering OPERATIONAL)."""
+        live = self.node.nmt._state == NMT_OPERATIONAL and not self.silenced
+        for plan in self._event_tpdos:
+            if not live:
+                plan.last = b""
                 continue
-            self.tpdo_sent += 1
-            if self.tpdo_delay_s > 0:
-                self._later(self.tpdo_delay_s, pdo.cob_id, frame)
-            else:
-                self.network.send_message(pdo.cob_id, frame)
+            frame = self._sample(plan.pdo)
+            if frame != plan.last:
+                plan.last = frame
+                self._transmit(plan.pdo.cob_id, frame)
+
+    def _sample(self, pdo: canopen.pdo.PdoMap) -> bytes:
+        for var in pdo.map:
+            if var.length:
+                var.set_data(self.node.get_data(var.index, var.subindex))
+        return bytes(pdo.data)
+
+    def _transmit(self, cob_id: int, frame: bytes) -> None:
+        """Send one TPDO frame, subject to the injected drop and delay."""
+        if self.tpdo_drop:
+            if self.tpdo_drop != FOREVER:
+                self.tpdo_drop -= 1
+            return
+        self.tpdo_sent += 1
+        if self.tpdo_delay_s > 0:
+            self._later(self.tpdo_delay_s, cob_id, frame)
+        else:
+            self.network.send_message(cob_id, frame)
 
     def _later(self, delay: float, cob_id: int, frame: bytes) -> None:
         """Send a frame `delay` s from now, in order behind the frames already delayed."""
@@ -512,6 +536,7 @@ class SimDrive:
                 # No SYNC: the drive's own clock runs ramps and profiles. Enabled CSP waits for SYNC
                 # (its interpolation is SYNC-locked) until the loss-of-SYNC fault.
                 self._advance(min(now - self.last_tick, 3 * period), now)
+            self._send_events()
 
     def _on_master_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
         self.master_seen = time.monotonic()

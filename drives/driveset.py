@@ -84,11 +84,12 @@ class DriveSet:
         self._stop.set()
         if self._clock is not None:
             self._clock.join(timeout=2.0)
+        if self.network is not None and self.network.notifier is not None:
+            # first the receive thread: a SYNC handled after detach() would send on no network
+            self.network.notifier.stop(self.network.NOTIFIER_SHUTDOWN_TIMEOUT)
         for drive in self:
             drive.detach()
         if self.network is not None:
-            if self.network.notifier is not None:
-                self.network.notifier.stop(self.network.NOTIFIER_SHUTDOWN_TIMEOUT)
             if self._own_bus:
                 self.bus.shutdown()
                 self.bus = None

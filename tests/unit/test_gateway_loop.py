@@ -238,6 +238,19 @@ def test_reset_refuses_while_a_drive_sends_heartbeats_but_no_position_feedback(c
     assert gw.reset()["state"] == "IDLE"
 
 
+def test_lean_pdo_layout_enables_and_completes_a_job(cell):
+    # lean: target alone every SYNC, the controlword only on change, the statusword event-driven
+    cfg, drives, gw = cell(gateway={"pdo_layout": "lean", "feedback_loss_cycles": 100})
+    loop = gw.loop
+    assert drives["X"].node.tpdo[2].trans_type == 255 and drives["X"].node.tpdo[1].map[0].index == 0x6064
+    plan = line_plan(cfg, loop.current_q(), Q1, 1.0)
+    loop.start_job(Job("line", [plan], id=1))
+    wait_for(lambda: loop.state == "IDLE", loop=loop)
+    assert loop.job.state == "completed"
+    assert (np.abs(np.array(loop.current_q()) - Q1) <= np.array(loop.end_tol)).all()
+    assert loop.fault is None
+
+
 def test_following_error_beyond_gateway_window_faults(cell):
     cfg, _drives, gw = cell()
     loop = gw.loop

@@ -53,13 +53,20 @@ SYNC_LOSS_PERIODS = 1000
 
 
 def back_and_forth(cfg, q_start, seconds: float) -> list[Plan]:
-    """Jerk-limited rest-to-rest moves between two mid-travel points, for at least `seconds`."""
-    vmax = np.array([cfg.axes[a].vmax for a in AXIS_NAMES])
+    """Jerk-limited rest-to-rest moves between two mid-travel points, for at least `seconds`.
+
+    Planned at a third of every axis's vmax, so the drives' following lag stays well inside the
+    gateway's windows: a fault would stop the job and the benchmark would time a standstill.
+    """
+    slow = cfg.model_copy(
+        update={"axes": {n: a.model_copy(update={"vmax": a.vmax / 3}) for n, a in cfg.axes.items()}}
+    )
+    vmax = np.array([slow.axes[a].vmax for a in AXIS_NAMES])
     a = np.array([100.0, 0.0, 50.0, 50.0, 0.0])
-    b = a + 0.25 * vmax  # a quarter of a second's travel at vmax on every axis
-    phases = [plan_joint_move(cfg, q_start, a)]
+    b = a + 0.5 * vmax  # half a second's travel at the reduced vmax on every axis
+    phases = [plan_joint_move(slow, q_start, a)]
     while sum(p.duration for p in phases) < seconds:
-        phases.append(plan_joint_move(cfg, *((a, b) if len(phases) % 2 else (b, a))))
+        phases.append(plan_joint_move(slow, *((a, b) if len(phases) % 2 else (b, a))))
     return phases
 
 
@@ -84,7 +91,7 @@ def stop_drives(drives) -> None:
         drives.wait(timeout=10)
 
 
-def run(cycle_ms: float, seconds: float, rt_priority: int, in_process: bool) -> dict:
+def run(cycle_ms: float, seconds: float, rt_priority: int, in_process: bool, spin_us: float | None) -> dict:
     cfg = load_config(
         overrides={
             "cycle_ms": cycle_ms,
@@ -96,6 +103,7 @@ def run(cycle_ms: float, seconds: float, rt_priority: int, in_process: bool) -> 
                 "overrun_limit": 1000000,
                 "feedback_loss_cycles": 1000000,
                 "enable_timeout_s": 2.0,  # the benchmark measures the cycle, not the enable latency
+                **({"spin_us": spin_us} if spin_us is not None else {}),
             },
             "drives": {"sync_loss_periods": SYNC_LOSS_PERIODS},
         }
@@ -125,6 +133,8 @@ def run(cycle_ms: float, seconds: float, rt_priority: int, in_process: bool) -> 
         loop.stats = CycleStats(capacity=int(seconds / cfg.cycle_s) + 1000)
         time.sleep(seconds)
         summary = loop.stats.summary()
+        fault = loop.fault.message if loop.fault is not None else None
+        moving = loop.state == "RUNNING"
         loop.stop()
         thread.join()
     finally:
@@ -141,6 +151,8 @@ def run(cycle_ms: float, seconds: float, rt_priority: int, in_process: bool) -> 
         "busy_us": {k: round(v, 1) for k, v in summary["busy_us"].items()},
         "bus_load_worst": round(load.worst_share, 3),
         "scheduling": loop.scheduling,
+        "moving_at_end": moving,
+        "fault": fault,
     }
 
 
@@ -161,6 +173,9 @@ def main() -> None:
     parser.add_argument(
         "--cycle-ms", type=float, nargs="+", default=[2.0, 1.0], help="cycle times to run, ms (default 2 1)"
     )
+    parser.add_argument(
+        "--spin-us", type=float, help="spin this long before each SYNC, us (default gateway.spin_us)"
+    )
     args = parser.parse_args()
     how = "in this process, on the virtual bus"
     if args.drives == "process":
@@ -173,7 +188,9 @@ def main() -> None:
         else:
             how = "separate process, udp_multicast on loopback (private network namespace)"
     in_process = args.drives == "thread"
-    out = {f"{c:g}ms": run(c, args.seconds, args.rt_priority, in_process) for c in args.cycle_ms}
+    out = {
+        f"{c:g}ms": run(c, args.seconds, args.rt_priority, in_process, args.spin_us) for c in args.cycle_ms
+    }
     out["drives"] = how
     print(json.dumps(out))
 
