@@ -8,7 +8,6 @@ from pydantic import Field
 
 from .base import Section
 
-
 Interface = Literal["virtual", "socketcan", "udp_multicast"]
 BUS_INTERFACES: tuple[str, ...] = get_args(Interface)
 

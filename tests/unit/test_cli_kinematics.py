@@ -81,9 +81,9 @@ def test_bad_input_is_one_line_and_exit_2(capsys, argv, needle):
 
 def test_console_script_entry_point():
     """The installed `cellgate` entry point answers (the module path in pyproject is right)."""
+    entry = "import sys; from tools.cli.main import main; sys.exit(main())"
     res = subprocess.run(
-        [sys.executable, "-c", "import sys; from tools.cli.main import main; sys.exit(main())", "ik", "--json", *POSE],
-        capture_output=True, text=True, check=False,
-    )  # fmt: skip
+        [sys.executable, "-c", entry, "ik", "--json", *POSE], capture_output=True, text=True, check=False
+    )
     assert res.returncode == 0, res.stderr
     assert "counts" in json.loads(res.stdout)

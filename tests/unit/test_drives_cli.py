@@ -79,8 +79,8 @@ import subprocess, sys, canopen
 from gateway.canbus import open_bus
 from gateway.config.bus import CanConfig
 cfg = CanConfig(interface="udp_multicast", channel="239.74.163.2")
-drives = subprocess.Popen([sys.executable, "-m", "tools.cli.main", "drives", "--bus", "udp_multicast:239.74.163.2"],
-                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+cmd = [sys.executable, "-m", "tools.cli.main", "drives", "--bus", "udp_multicast:239.74.163.2"]
+drives = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
 assert drives.stdout.readline().startswith('{"ready": true')
 net = canopen.Network(open_bus(cfg)); net.connect()
 node = net.add_node(5, "config/drive.eds")

@@ -226,7 +226,7 @@ def test_silenced_drive_stops_all_axes_within_heartbeat_timeout(cell):
 
 
 def test_reset_refuses_while_a_drive_sends_heartbeats_but_no_position_feedback(cell):
-    cfg, drives, gw = cell(gateway={"feedback_loss_cycles": 20, "heartbeat_timeout_ms": 300.0})
+    _cfg, drives, gw = cell(gateway={"feedback_loss_cycles": 20, "heartbeat_timeout_ms": 300.0})
     loop = gw.loop
     assert drives.control("drop 4 all").startswith("ok")  # B2: heartbeat on, TPDOs dropped
     wait_for(lambda: loop.state == "FAULT")

@@ -50,11 +50,11 @@ def main() -> None:
         platform.inverse(poses[i % args.poses])
         lat[i] = (time.perf_counter_ns() - t0) / 1000.0
 
+    rate = {"median": round(statistics.median(rates)), "min": round(min(rates)), "max": round(max(rates))}
+    single = {"median": round(float(np.median(lat)), 2), "p99": round(float(np.percentile(lat, 99)), 2)}
     print(json.dumps({
-        "vectorized_poses_per_s": {"median": round(statistics.median(rates)), "min": round(min(rates)),
-                                   "max": round(max(rates)), "batch": args.poses, "repeats": args.repeats},
-        "single_pose_us": {"median": round(float(np.median(lat)), 2), "p99": round(float(np.percentile(lat, 99)), 2),
-                           "calls": args.single_calls},
+        "vectorized_poses_per_s": {**rate, "batch": args.poses, "repeats": args.repeats},
+        "single_pose_us": {**single, "calls": args.single_calls},
         "targets": {"vectorized_poses_per_s": 1_000_000, "single_pose_us": 20},
     }))  # fmt: skip
 

@@ -32,14 +32,12 @@ from pathlib import Path
 import can
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from drives.driveset import DriveSet
 from gateway.busload import bus_load
 from gateway.canbus import foreign_interfaces
 from gateway.config import AXIS_NAMES, load_config
-from gateway.kinematics import PosePlatform
 from gateway.master import Master, MasterError
 from gateway.master.layout import LAYOUTS
 from gateway.rt.clock import set_threads_realtime
@@ -48,6 +46,7 @@ from gateway.rt.stats import CycleStats
 from gateway.trajectory import Plan, plan_joint_move
 from tools import netns
 
+ROOT = Path(__file__).resolve().parents[2]
 GROUP = "239.74.163.2"  # the udp_multicast channel (python-can's default IPv4 group)
 SYNC_LOSS_PERIODS = 1000
 
