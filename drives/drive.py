@@ -49,12 +49,13 @@ MODE_PP, MODE_CSP = 1, 8
 FOREVER = 0xFFFF  # 0x2000:3 value that drops every TPDO
 
 NMT_OPERATIONAL, NMT_STOPPED = 5, 4
-# A SYNC that reaches the drive more than this long after the bus received it has many newer SYNCs
-# queued behind it: the simulator process was starved of CPU (a real drive never is). It skips the
-# TPDOs of such SYNCs, so an overloaded simulator drops feedback, as a master would see from a
+# A SYNC that reaches the drive more than this long after the bus received it has hundreds of newer
+# SYNCs queued behind it: the simulator process was starved of CPU (a real drive never is). It skips
+# the TPDOs of such SYNCs, so an overloaded simulator drops feedback, as a master would see from a
 # failing drive, and catches up, instead of working through a growing backlog and answering every
-# controlword seconds late. Ordinary scheduling delays (a few cycles) stay well below it.
-STALE_SYNC_S = 0.1
+# controlword seconds late (12 s in a loaded UML). Stalls of a process sharing its GIL with the
+# drives (the in-process demo: ~100 ms) stay below it: their late TPDOs still count as feedback.
+STALE_SYNC_S = 0.5
 
 _ABORT_RANGE = 0x06090030  # value range of parameter exceeded
 _ABORT_MAPPING = 0x06040041  # object cannot be mapped to the PDO

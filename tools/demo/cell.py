@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 import socket
 import subprocess
 import sys
@@ -39,15 +41,23 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def demo_config(base: CellConfig, workdir: Path) -> Path:
-    """The base cell as a standalone file in `workdir`: a fresh loopback port and virtual channel,
-    absolute paths, the run record in workdir/runs, and the demo camera's latency allowance."""
+MULTICAST_GROUP = "239.74.163.2"
+
+
+def demo_config(base: CellConfig, workdir: Path, drives_process: bool = False) -> Path:
+    """The base cell as a standalone file in `workdir`: a fresh loopback port, the bus (a virtual
+    channel, or udp_multicast for drives in their own process), absolute paths, the run record in
+    workdir/runs, and the demo camera's latency allowance."""
+    workdir.mkdir(parents=True, exist_ok=True)
     data = base.model_dump(mode="json")
     for section, key in _PATH_FIELDS:
         if data[section].get(key):
             data[section][key] = str(base.resolve(data[section][key]))
     data["zenoh"]["endpoint"] = f"tcp/127.0.0.1:{free_port()}"
-    data["can"].update(interface="virtual", channel=f"demo-{uuid.uuid4().hex[:8]}")
+    if drives_process:
+        data["can"].update(interface="udp_multicast", channel=MULTICAST_GROUP)
+    else:
+        data["can"].update(interface="virtual", channel=f"demo-{uuid.uuid4().hex[:8]}")
     data["gateway"]["record_dir"] = str(workdir / "runs")
     data["correction"]["max_age_s"] = CAMERA_LATENCY_S
     data["camera"]["rate_hz"] = CAMERA_RATE_HZ
@@ -61,23 +71,49 @@ def demo_config(base: CellConfig, workdir: Path) -> Path:
     data["drives"]["sync_loss_periods"] = max(data["drives"]["sync_loss_periods"], 50)
     data["gateway"]["feedback_loss_cycles"] = max(data["gateway"]["feedback_loss_cycles"], 50)
     data["gateway"]["overrun_limit"] = max(data["gateway"]["overrun_limit"], 50)
+    # The gateway computes following error against the target of the SYNC a TPDO arrived in; a
+    # drive thread that answers a few cycles late (the same GIL) inflates it by speed x delay.
+    # The windows are tripled here; the run's max_following_error_mm reports what was seen.
+    for axis in data["axes"].values():
+        axis["following_error_window"] = 3 * axis["following_error_window"]
     path = workdir / "cell.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
 
 
 def run_once(
-    base: CellConfig, error: CalibrationError, corrected: bool, timeout_s: float = 600.0, log=print
+    base: CellConfig,
+    error: CalibrationError,
+    corrected: bool,
+    timeout_s: float = 600.0,
+    log=print,
+    drives_process: bool = False,
+    keep: Path | None = None,
 ) -> dict:
-    """Run the standard path once on the simulated cell; the RUN object of `cellgate demo --json`."""
+    """Run the standard path once on the simulated cell; the RUN object of `cellgate demo --json`.
+
+    drives_process: the simulated drives as a `cellgate drives` process on udp_multicast (this
+    process must be in a loopback-only network namespace), else inside the daemon (virtual bus).
+    keep: a directory to run in and keep (config, process logs, run record); default a temporary one.
+    """
     with tempfile.TemporaryDirectory(prefix="cellgate-demo-") as tmp:
-        workdir = Path(tmp)
-        cfg_path = demo_config(base, workdir)
+        workdir = Path(tmp) if keep is None else keep
+        cfg_path = demo_config(base, workdir, drives_process)
         cfg = load_config(cfg_path)
         # The daemon is a process of its own, as on the cell PC: nothing here shares its GIL.
-        daemon = _spawn(
-            workdir, "gateway", ["tools.cli.main", "run", "--config", str(cfg_path), "--sim-drives"]
-        )
+        run = ["tools.cli.main", "run", "--config", str(cfg_path)]
+        drives = None
+        if drives_process:
+            # A real drive answers within its cycle whatever the PC does: the simulator gets a real-time
+            # priority just below the loop's, or the camera renderer delays its TPDOs by 100s of ms
+            # and the images show the axes where they were (stamped when they were read).
+            drives = _spawn(
+                workdir,
+                "drives",
+                ["tools.cli.main", "drives", "--config", str(cfg_path)],
+                fifo=cfg.gateway.rt_priority - 5,
+            )
+        daemon = _spawn(workdir, "gateway", run if drives_process else [*run, "--sim-drives"])
         procs: list[subprocess.Popen] = []
         try:
             with DaemonClient(cfg) as client:
@@ -93,7 +129,7 @@ def run_once(
             distance, angle = CellPlant(cfg, error).error_to(q_end, load_path(cfg)[-1])
             corrections = int(status.corrections.get("applied", 0))
         finally:
-            for p in [*procs, daemon]:
+            for p in [*procs, daemon, *([drives] if drives else [])]:
                 _stop(p)
         header, cycles, events = read_record(latest_record(workdir / "runs"))
         return {
@@ -138,11 +174,20 @@ def record_figures(cfg: CellConfig, header: dict, cycles: np.ndarray, events: li
     }
 
 
-def _spawn(workdir: Path, name: str, args: list[str], nice: int = 0) -> subprocess.Popen:
-    """`python -m ARGS` as a child process, its output in workdir/NAME.log."""
+def _spawn(workdir: Path, name: str, args: list[str], nice: int = 0, fifo: int = 0) -> subprocess.Popen:
+    """`python -m ARGS` as a child process, its output in workdir/NAME.log; `fifo` > 0: SCHED_FIFO
+    at that priority where permitted (else the normal scheduler at `nice`)."""
+
+    def realtime() -> None:
+        with contextlib.suppress(PermissionError, OSError):
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
+
     with open(workdir / f"{name}.log", "w") as out:
         return subprocess.Popen(
-            ["nice", "-n", str(nice), sys.executable, "-m", *args], stdout=out, stderr=subprocess.STDOUT
+            ["nice", "-n", str(nice), sys.executable, "-m", *args],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            preexec_fn=realtime if fifo > 0 else None,
         )
 
 

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
-from ..common import add_config, add_json, config_of, emit, table
+from ..common import CliError, add_config, add_json, config_of, emit, table
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,6 +25,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config(p)
     add_json(p)
     p.add_argument("--only", choices=("corrected", "uncorrected"), help="run one of the two runs only")
+    p.add_argument(
+        "--keep",
+        type=Path,
+        metavar="DIR",
+        help="run in DIR/corrected and DIR/uncorrected and keep them (config, process logs, run records)",
+    )
+    p.add_argument(
+        "--drives",
+        choices=("auto", "process", "daemon"),
+        default="auto",
+        help="simulated drives in their own process on udp_multicast inside a loopback-only network "
+        "namespace (process; the demo re-executes itself there), or inside the daemon on the virtual "
+        "bus (daemon); auto: process where such a namespace can be made",
+    )
     error_args(p)
     p.set_defaults(func=run_demo)
 
@@ -32,13 +47,30 @@ def run_demo(args: argparse.Namespace) -> int:
     from tools.demo.camera_feed import error_of
     from tools.demo.cell import run_once
 
+    from gateway.canbus import foreign_interfaces
+    from tools import netns
+
     cfg = config_of(args)
     error = error_of(args)
+    if args.drives != "daemon" and foreign_interfaces():  # not in a loopback-only namespace yet
+        if netns.run(["true"]) == 0:
+            argv = [a for a in sys.argv[1:] if not a.startswith("--drives")]
+            return netns.run([sys.executable, "-m", "tools.cli.main", *argv, "--drives", "process"])
+        if args.drives == "process":
+            raise CliError("--drives process: no loopback-only network namespace can be made here")
+        args.drives = "daemon"
     progress = (lambda msg: print(msg, file=sys.stderr)) if args.json else print
     runs = {}
     for name in ("corrected", "uncorrected"):
         if args.only in (None, name):
-            runs[name] = run_once(cfg, error, corrected=(name == "corrected"), log=progress)
+            runs[name] = run_once(
+                cfg,
+                error,
+                corrected=(name == "corrected"),
+                log=progress,
+                drives_process=args.drives != "daemon",
+                keep=args.keep / name if args.keep else None,
+            )
     out = {**runs, "paused": any(r.pop("paused") for r in runs.values())}
     emit(out, args.json, lambda o: _text(o, error))
     return 0 if all(r["job"] == "completed" for r in runs.values()) else 1
