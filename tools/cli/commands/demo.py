@@ -44,11 +44,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    from tools.demo.camera_feed import error_of
-    from tools.demo.cell import run_once
-
     from gateway.canbus import foreign_interfaces
     from tools import netns
+    from tools.demo.camera_feed import error_of
+    from tools.demo.cell import run_once
 
     cfg = config_of(args)
     error = error_of(args)
