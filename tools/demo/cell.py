@@ -71,9 +71,10 @@ def demo_config(base: CellConfig, workdir: Path, drives_process: bool = False) -
     data["drives"]["sync_loss_periods"] = max(data["drives"]["sync_loss_periods"], 50)
     data["gateway"]["feedback_loss_cycles"] = max(data["gateway"]["feedback_loss_cycles"], 50)
     data["gateway"]["overrun_limit"] = max(data["gateway"]["overrun_limit"], 50)
-    # The gateway computes following error against the target of the SYNC a TPDO arrived in; a
-    # drive thread that answers a few cycles late (the same GIL) inflates it by speed x delay.
-    # The windows are tripled here; the run's max_following_error_mm reports what was seen.
+    # The gateway computes following error against the target of the SYNC a TPDO arrived in; drives
+    # that answer a few cycles late (in the daemon's GIL, or a process sharing the two cores with the
+    # renderer) inflate it by speed x delay. The windows are tripled here; the run's
+    # max_following_error_mm reports what was seen.
     for axis in data["axes"].values():
         axis["following_error_window"] = 3 * axis["following_error_window"]
     path = workdir / "cell.yaml"

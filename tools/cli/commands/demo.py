@@ -53,8 +53,8 @@ def run_demo(args: argparse.Namespace) -> int:
     error = error_of(args)
     if args.drives != "daemon" and foreign_interfaces():  # not in a loopback-only namespace yet
         if netns.run(["true"]) == 0:
-            argv = [a for a in sys.argv[1:] if not a.startswith("--drives")]
-            return netns.run([sys.executable, "-m", "tools.cli.main", *argv, "--drives", "process"])
+            # the same command line again inside; argparse takes the last --drives
+            return netns.run([sys.executable, "-m", "tools.cli.main", *sys.argv[1:], "--drives", "process"])
         if args.drives == "process":
             raise CliError("--drives process: no loopback-only network namespace can be made here")
         args.drives = "daemon"
