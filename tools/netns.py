@@ -42,6 +42,15 @@ def run(cmd: list[str], **popen) -> int:
     return subprocess.run(wrapped, check=False, **popen).returncode
 
 
+def available() -> bool:
+    """A loopback-only namespace can be made here (a quiet trial run of `true`)."""
+    try:
+        wrapped = command(["true"])
+    except OSError:
+        return False
+    return subprocess.run(wrapped, check=False, capture_output=True).returncode == 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("cmd", nargs=argparse.REMAINDER, help="-- CMD [ARG ...]")

@@ -269,14 +269,18 @@ class Gateway:
         silent is not back merely because its heartbeat is not overdue yet (MasterError if not)."""
         master = self.master
         timeout = self.cfg.gateway.heartbeat_timeout_ms / 1000
-        deadline = time.monotonic() + timeout
-        while stale := [lk for lk in master.links if master.sync_count - lk.feedback_sync > fresh_cycles]:
-            if time.monotonic() > deadline:
-                names = ", ".join(lk.label for lk in stale)
+
+        def stale() -> list:
+            return [lk for lk in master.links if master.sync_count - lk.feedback_sync > fresh_cycles]
+
+        try:
+            self._wait(lambda: not stale(), timeout, "position feedback")
+        except TimeoutError:
+            if late := stale():  # else it arrived just at the deadline
+                names = ", ".join(lk.label for lk in late)
                 raise MasterError(
                     f"reset: no position feedback from {names} within {timeout:g} s; the fault stays"
-                )
-            time.sleep(0.002)
+                ) from None
 
     # -- status ------------------------------------------------------------------------------
     def status(self) -> dict:

@@ -92,7 +92,7 @@ net.disconnect(); drives.terminate(); sys.exit(drives.wait(10))
 def test_drives_process_answers_sdo_over_udp_multicast_in_a_private_namespace():
     from tools import netns
 
-    if netns.run(["true"]) != 0:
+    if not netns.available():
         pytest.skip("no loopback-only network namespace here (needs root or user namespaces)")
     out = subprocess.run(
         netns.command([sys.executable, "-c", _SDO_OVER_MULTICAST]),

@@ -17,7 +17,6 @@ import gc
 import itertools
 import json
 import os
-import subprocess
 import sys
 import threading
 import time
@@ -169,17 +168,10 @@ def bench_vcan(seconds: float) -> dict:
     """Inside UML: `cellgate drives` as its own process on vcan0, this process as the SYNC master."""
     cfg = load_config()
     tpdo_ids = {0x180 + a.node_id for _, a in cfg.axes.items()}
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli.main", "drives", "--bus", "socketcan:vcan0"],
-        cwd=REPO,
-        env=env,
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        text=True,
-    )
+    from tools.cli.commands.drives import spawn
+
+    proc, _ = spawn(["--bus", "socketcan:vcan0"])
     try:
-        proc.stdout.readline()  # {"ready": true, ...}
         out = _sweep(
             lambda: can.Bus(interface="socketcan", channel="vcan0"), UML_RATES, seconds, tpdo_ids, False
         )

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import threading
 import time
@@ -45,6 +44,7 @@ from gateway.rt.loop import Job, RtLoop
 from gateway.rt.stats import CycleStats
 from gateway.trajectory import Plan, plan_joint_move
 from tools import netns
+from tools.cli.commands.drives import spawn
 
 ROOT = Path(__file__).resolve().parents[2]
 GROUP = "239.74.163.2"  # the udp_multicast channel (python-can's default IPv4 group)
@@ -73,13 +73,8 @@ def start_drives(cfg, in_process: bool):
     """The simulated drives: a DriveSet here, or a `cellgate drives` process (returns its Popen)."""
     if in_process:
         return DriveSet(cfg, can.Bus(interface="virtual", channel=cfg.can.channel)).start()
-    cmd = [sys.executable, "-m", "tools.cli.main", "drives", "--bus", f"udp_multicast:{GROUP}"]
-    cmd += ["--cycle-ms", f"{cfg.cycle_ms:g}", "--sync-loss-periods", str(SYNC_LOSS_PERIODS)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    if not proc.stdout.readline().startswith('{"ready": true'):
-        proc.kill()
-        raise RuntimeError("cellgate drives did not become ready")
-    return proc
+    args = ["--bus", f"udp_multicast:{GROUP}", "--cycle-ms", f"{cfg.cycle_ms:g}"]
+    return spawn([*args, "--sync-loss-periods", str(SYNC_LOSS_PERIODS)])[0]
 
 
 def stop_drives(drives) -> None:
@@ -179,7 +174,7 @@ def main() -> None:
     how = "in this process, on the virtual bus"
     if args.drives == "process":
         if foreign_interfaces():  # not inside the loopback-only namespace yet: go there
-            if netns.run(["true"]) != 0:
+            if not netns.available():
                 print("rt_loop: no loopback-only network namespace here; drives in-process", file=sys.stderr)
                 args.drives = "thread"
             else:

@@ -52,7 +52,7 @@ def run_demo(args: argparse.Namespace) -> int:
     cfg = config_of(args)
     error = error_of(args)
     if args.drives != "daemon" and foreign_interfaces():  # not in a loopback-only namespace yet
-        if netns.run(["true"]) == 0:
+        if netns.available():
             # the same command line again inside; argparse takes the last --drives
             return netns.run([sys.executable, "-m", "tools.cli.main", *sys.argv[1:], "--drives", "process"])
         if args.drives == "process":

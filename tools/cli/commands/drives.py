@@ -10,9 +10,12 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import os
 import signal
+import subprocess
 import sys
 import threading
+from pathlib import Path
 
 from gateway.config.bus import BUS_INTERFACES
 
@@ -125,6 +128,30 @@ def run(args: argparse.Namespace) -> int:
     finally:
         drives.stop()
     return 0
+
+
+def spawn(args: list[str]) -> tuple[subprocess.Popen, dict]:
+    """`cellgate drives ARGS` as a child process (stdin: runtime control, stdout: its replies), once
+    it is ready: (process, its ready line). RuntimeError if it exits or says something else first."""
+    root = Path(__file__).resolve().parents[3]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli.main", "drives", *args],
+        cwd=root,
+        env={**os.environ, "PYTHONPATH": str(root)},
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    line = proc.stdout.readline()
+    try:
+        ready = json.loads(line)
+    except json.JSONDecodeError:
+        ready = {}
+    if not isinstance(ready, dict) or ready.get("ready") is not True:
+        proc.kill()
+        proc.wait()
+        raise RuntimeError(f"cellgate drives did not become ready (exit {proc.returncode}): {line.strip()!r}")
+    return proc, ready
 
 
 def _check(drives, line: str) -> None:
