@@ -117,6 +117,21 @@ def test_cli_refusal_is_one_line_and_exit_2(daemon):
     assert out.stderr.strip().count("\n") == 0 and "cannot resume in state IDLE" in out.stderr
 
 
+def await_state(client: DaemonClient, state: str, waiter: subprocess.Popen, timeout: float = 30.0) -> None:
+    """Wait for the daemon to publish `state`; fail at once, with what was seen, if it cannot come."""
+    seen: list[str] = []
+    deadline = time.monotonic() + timeout
+    while (status := client.next_status()).state != state:
+        if not seen or seen[-1] != status.state:
+            seen.append(status.state)
+        if status.state == "FAULT" or waiter.poll() is not None or time.monotonic() > deadline:
+            out, err = waiter.communicate(timeout=30) if waiter.poll() is not None else ("", "")
+            pytest.fail(
+                f"no {state}: states {seen}, fault {status.fault}, "
+                f"`job start` exit {waiter.returncode}: {err.strip()} {out.strip()}"
+            )
+
+
 def test_job_start_wait_exits_1_when_aborted(daemon):
     cfg_path, _, _ = daemon
     waiter = subprocess.Popen(
@@ -127,13 +142,10 @@ def test_job_start_wait_exits_1_when_aborted(daemon):
         text=True,
     )
     with DaemonClient(load_config(cfg_path)) as client:
-        deadline = time.monotonic() + 30
-        while client.next_status().state != "RUNNING":
-            assert time.monotonic() < deadline
+        await_state(client, "RUNNING", waiter)
         time.sleep(0.5)
         assert client.command("pause")["state"] == "PAUSING"
-        while client.next_status().state != "PAUSED":
-            assert time.monotonic() < deadline
+        await_state(client, "PAUSED", waiter)
         assert client.command("abort")["state"] in ("IDLE", "STOPPING")
     out, err = waiter.communicate(timeout=30)
     assert waiter.returncode == 1, err
