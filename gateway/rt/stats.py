@@ -40,13 +40,17 @@ class CycleStats:
             self._cpu1 = time.thread_time_ns()
             self._wall1 = time.monotonic_ns()
 
-    def summary(self, window: int | None = None) -> dict:
-        """Statistics over the last `window` cycles (default: all the ring holds); counters are totals."""
+    def history(self, window: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(signed jitter, busy time), us, of the last `window` cycles (default: all the ring holds)."""
         n = min(self.cycles, len(self._jitter), window or len(self._jitter))
         end = self.cycles % len(self._jitter)
         idx = np.arange(end - n, end) % len(self._jitter)
-        jit = np.abs(self._jitter[idx]) / 1000.0
-        busy = self._busy[idx] / 1000.0
+        return self._jitter[idx] / 1000.0, self._busy[idx] / 1000.0
+
+    def summary(self, window: int | None = None) -> dict:
+        """Statistics over the last `window` cycles (default: all the ring holds); counters are totals."""
+        jit, busy = self.history(window)
+        jit, n = np.abs(jit), len(jit)
         wall = self._wall1 - self._wall0
 
         def pct(a, q):

@@ -38,9 +38,18 @@ def daemon(tmp_path_factory):
     data = yaml.safe_load((PROJECT_CONFIG_DIR / "cell.yaml").read_text())
     data["zenoh"]["endpoint"] = f"tcp/127.0.0.1:{free_port()}"
     data["trajectory"]["path"] = str(PROJECT_CONFIG_DIR / "standard_path.csv")
-    # A shared CI machine can stall the one-process cell for tens of ms: give the drives more SYNC slack.
-    data["drives"] = {"eds": str(PROJECT_CONFIG_DIR / "drive.eds"), "sync_loss_periods": 100}
-    data["gateway"] = {"record_dir": str(tmp / "runs"), "feedback_loss_cycles": 100}
+    # This module tests the command interface. A shared CI machine can stall the one-process cell
+    # (drives, loop and Zenoh in one interpreter) for a few hundred ms, which would fault it:
+    # supervision gets wide windows here; tests/unit/test_gateway_loop.py tests the real ones.
+    data["drives"] = {"eds": str(PROJECT_CONFIG_DIR / "drive.eds"), "sync_loss_periods": 500}
+    data["gateway"] = {
+        "record_dir": str(tmp / "runs"),
+        "feedback_loss_cycles": 500,
+        "overrun_limit": 500,
+        "heartbeat_timeout_ms": 2000,
+    }
+    for axis in data["axes"].values():
+        axis["following_error_window"] = 3 * axis["following_error_window"]
     data["can"]["channel"] = f"zt-{os.getpid()}"
     cfg_path = tmp / "cell.yaml"
     cfg_path.write_text(yaml.safe_dump(data))

@@ -1,6 +1,6 @@
 """Benchmark of the gateway's real-time loop: master, PDO traffic and SYNC for five axes, on the host.
 
-    python tools/bench/rt_loop.py [--seconds N] [--rt-priority P] [--drives process|thread]
+    python tools/bench/rt_loop.py [--seconds N] [--rt-priority P] [--drives process|thread] [--trace DIR]
 
 For each cycle (2 ms, then 1 ms) the gateway's own Master and RtLoop boot, configure and enable the
 simulated drives, then stream moves back and forth on every axis for N seconds (default 60). The drives
@@ -46,7 +46,6 @@ from gateway.trajectory import Plan, plan_joint_move
 from tools import netns
 from tools.cli.commands.drives import spawn
 
-ROOT = Path(__file__).resolve().parents[2]
 GROUP = "239.74.163.2"  # the udp_multicast channel (python-can's default IPv4 group)
 SYNC_LOSS_PERIODS = 1000
 
@@ -85,7 +84,14 @@ def stop_drives(drives) -> None:
         drives.wait(timeout=10)
 
 
-def run(cycle_ms: float, seconds: float, rt_priority: int, in_process: bool, spin_us: float | None) -> dict:
+def run(
+    cycle_ms: float,
+    seconds: float,
+    rt_priority: int,
+    in_process: bool,
+    spin_us: float | None,
+    trace: Path | None = None,
+) -> dict:
     cfg = load_config(
         overrides={
             "cycle_ms": cycle_ms,
@@ -127,6 +133,16 @@ def run(cycle_ms: float, seconds: float, rt_priority: int, in_process: bool, spi
         loop.stats = CycleStats(capacity=int(seconds / cfg.cycle_s) + 1000)
         time.sleep(seconds)
         summary = loop.stats.summary()
+        if trace is not None:
+            jitter, busy = loop.stats.history()
+            np.savetxt(
+                trace,
+                np.column_stack([jitter, busy]),
+                fmt="%.2f",
+                delimiter=",",
+                header="jitter_us,busy_us",
+                comments="",
+            )
         fault = loop.fault.message if loop.fault is not None else None
         moving = loop.state == "RUNNING"
         loop.stop()
@@ -170,6 +186,12 @@ def main() -> None:
     parser.add_argument(
         "--spin-us", type=float, help="spin this long before each SYNC, us (default gateway.spin_us)"
     )
+    parser.add_argument(
+        "--trace",
+        type=Path,
+        metavar="DIR",
+        help="write each measured cycle's signed jitter and busy time, us, to DIR/rt_loop_<cycle>.csv",
+    )
     args = parser.parse_args()
     how = "in this process, on the virtual bus"
     if args.drives == "process":
@@ -178,12 +200,22 @@ def main() -> None:
                 print("rt_loop: no loopback-only network namespace here; drives in-process", file=sys.stderr)
                 args.drives = "thread"
             else:
-                sys.exit(netns.run([sys.executable, __file__, *sys.argv[1:]], cwd=ROOT))
+                sys.exit(netns.run([sys.executable, str(Path(__file__).resolve()), *sys.argv[1:]]))
         else:
             how = "separate process, udp_multicast on loopback (private network namespace)"
     in_process = args.drives == "thread"
+    if args.trace is not None:
+        args.trace.mkdir(parents=True, exist_ok=True)
     out = {
-        f"{c:g}ms": run(c, args.seconds, args.rt_priority, in_process, args.spin_us) for c in args.cycle_ms
+        f"{c:g}ms": run(
+            c,
+            args.seconds,
+            args.rt_priority,
+            in_process,
+            args.spin_us,
+            args.trace / f"rt_loop_{c:g}ms.csv" if args.trace else None,
+        )
+        for c in args.cycle_ms
     }
     out["drives"] = how
     print(json.dumps(out))
