@@ -448,10 +448,12 @@ class SimDrive:
             if self.node.nmt._state == NMT_OPERATIONAL and not self.silenced:
                 self._send_tpdos(send=not stale)
             # CSP interpolation runs on the SYNC clock: every SYNC is one communication cycle period.
-            self._advance(self._period(), now)
+            self._advance(self.sync_period, now)
             self._send_events()
 
-    def _period(self) -> float:
+    @property
+    def sync_period(self) -> float:
+        """The communication cycle period (0x1006), s; the configured cycle while it is 0."""
         us = self._p[(0x1006, 0)]
         return us * 1e-6 if us > 0 else self.cycle_s
 
@@ -523,7 +525,7 @@ class SimDrive:
     def poll(self, now: float) -> None:
         """Called by the drive set's clock between SYNCs: free-running ticks and the watchdogs."""
         with self.lock:
-            period = self._period()
+            period = self.sync_period
             if self.sm.enabled and self.mode == MODE_CSP:
                 since = now - max(self.last_sync, self.enabled_at)
                 if since > self.cfg.sync_loss_periods * period:

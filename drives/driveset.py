@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 from pathlib import Path
@@ -102,11 +103,26 @@ class DriveSet:
         self.stop()
 
     def _run_clock(self) -> None:
-        """Between SYNCs: watchdogs (loss of SYNC, master heartbeat) and the drives' free-running ticks."""
-        period = max(self.cfg.cycle_s, 0.005)  # watchdog resolution; SYNC itself drives the loop
-        while not self._stop.wait(period):
+        """Between SYNCs: watchdogs (loss of SYNC, master heartbeat) and the drives' free-running ticks.
+
+        It wakes every `resolution` s or a little later: while SYNCs come, half a SYNC period after
+        one, never with one. A watchdog wake-up that coincided with the SYNC every few cycles delayed
+        a real-time master's SYNC on the shared CPUs (tools/bench/rt_loop.py: 1 cycle in 5 late by
+        50-300 us).
+        """
+        drives = list(self)
+        resolution = max(self.cfg.cycle_s, 0.005)
+        while True:
             now = time.monotonic()
-            for drive in self:
+            wake = now + resolution
+            last = max(drive.last_sync for drive in drives)
+            period = drives[0].sync_period
+            if now - last < 10 * period:  # SYNCs are coming: wake mid-cycle
+                wake = last + (math.ceil((wake - last) / period - 0.5) + 0.5) * period
+            if self._stop.wait(wake - now):
+                return
+            now = time.monotonic()
+            for drive in drives:
                 drive.poll(now)
 
     def status(self) -> list[dict]:

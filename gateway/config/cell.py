@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field, PrivateAttr
+from pydantic import Field, PrivateAttr, model_validator
 
 from .axes import AxesConfig
 from .base import Section
@@ -42,6 +42,22 @@ class CellConfig(Section):
     drives: DrivesConfig = Field(default_factory=DrivesConfig)
 
     _base_dir: Path = PrivateAttr(default_factory=Path.cwd)
+
+    @model_validator(mode="after")
+    def _read_inside_the_cycle(self) -> CellConfig:
+        g, cycle_us = self.gateway, self.cycle_ms * 1000.0
+        if not g.spin_us < self.read_us < cycle_us:
+            auto = "" if g.read_us else " (half the cycle)"
+            raise ValueError(
+                f"gateway.read_us = {self.read_us:g}{auto} must lie between gateway.spin_us ({g.spin_us:g}) "
+                f"and the cycle ({cycle_us:g} us): the loop reads the bus, then spins to the SYNC"
+            )
+        return self
+
+    @property
+    def read_us(self) -> float:
+        """When the loop reads the bus, us before each SYNC (gateway.read_us, 0 = half the cycle)."""
+        return self.gateway.read_us or self.cycle_ms * 500.0
 
     @property
     def base_dir(self) -> Path:

@@ -25,6 +25,9 @@ class GatewayConfig(Section):
       at its absolute deadlines).
     rt_priority: SCHED_FIFO priority of the loop thread (1..99), 0 = normal scheduling.
     spin_us: the loop sleeps to this long before each deadline, then spins on the clock, us.
+    read_us: the loop reads the bus this long before each SYNC (the previous SYNC's TPDOs,
+      heartbeats, EMCY, SDO replies), us; 0 = half the cycle. Above spin_us and below the cycle;
+      a TPDO that arrives later is read a cycle later.
     overrun_limit: this many consecutive overrun cycles is a fault.
     feedback_loss_cycles: this many cycles without a drive's position TPDO is a fault.
     stop_time_s: duration of a controlled stop (pause, fault) along the path, s; 0 = derived from
@@ -49,6 +52,7 @@ class GatewayConfig(Section):
     sync_source: Literal["auto", "kernel", "loop"] = "auto"
     rt_priority: Annotated[int, Field(ge=0, le=99)] = 0
     spin_us: Annotated[float, Field(ge=0, le=5000)] = 200.0
+    read_us: Annotated[float, Field(ge=0, le=100000)] = 0.0
     overrun_limit: Annotated[int, Field(ge=1)] = 5
     feedback_loss_cycles: Annotated[int, Field(ge=1)] = 10
     stop_time_s: Annotated[float, Field(ge=0, le=30)] = 0.0

@@ -12,15 +12,18 @@ Lifecycle (like a ros2_control hardware interface):
 - `enable(axes)` / `disable()`: the CiA 402 sequence, one transition at a time, each with its own
   timeout. It runs in a command thread while the real-time loop streams SYNC and RPDOs: the
   controlword goes out in the cyclic RPDO, the statusword comes back in the cyclic TPDO.
-- Per cycle, non-blocking: `write_targets(counts)` then `sync()`; feedback is kept up to date by the
-  TPDO callbacks in `AxisLink`. SDO is never used from the cyclic path.
+- Per cycle, in the loop's thread: `write_targets(counts)`, `read()` shortly before the SYNC, then
+  `sync()`. While the loop runs it owns reception (`take_reception()`): canopen's notifier thread is
+  stopped and `read()` dispatches every queued frame (TPDO feedback into `AxisLink`, heartbeats,
+  EMCY, SDO replies for a command thread) through canopen's own listener. No receive thread then
+  competes with the loop for the GIL, and every TPDO is dispatched before the next SYNC is counted,
+  so it is attributed to the SYNC it answered. SDO is never used from the cyclic path.
 """
 
 from __future__ import annotations
 
 import logging
 import struct
-import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -75,8 +78,9 @@ class Emergency:
 class AxisLink:
     """One drive as the cyclic path sees it: PDO variables to write, feedback kept by callbacks.
 
-    Feedback fields are written by the CAN notifier thread and read by the loop; each is a single
-    Python object assignment, so a reader sees either the old or the new value.
+    Feedback fields are written where frames are dispatched (the loop's `Master.read()`, or canopen's
+    notifier thread outside the cyclic phase) and read by other threads too; each is a single Python
+    object assignment, so a reader sees either the old or the new value.
     """
 
     axis: str
@@ -121,12 +125,11 @@ class Master:
         self._bus = bus
         self.network = canopen.Network()
         self.links: list[AxisLink] = []
+        self.network.NOTIFIER_CYCLE = 0.1  # its thread stops within this when the loop takes reception
         self.sync_count = 0
-        self._feedback = threading.Condition()
         self._heartbeat_task = None
         self._sync_msg = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
         self._sync_task = None
-        self._sync_cond = threading.Condition()
         self.kernel_sync = False
         self.last_sync_ns = 0
 
@@ -290,15 +293,12 @@ class Master:
             self.network.unsubscribe(0x80, self._on_sync)
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        with self._sync_cond:
-            self.last_sync_ns = time.monotonic_ns()
-            self.sync_count += 1
-            self._sync_cond.notify_all()
+        self.last_sync_ns = time.monotonic_ns()
+        self.sync_count += 1
 
     def wait_sync(self, after: int, timeout_s: float) -> bool:
-        """Block until a SYNC after number `after` has been seen (kernel-timed SYNC only)."""
-        with self._sync_cond:
-            return self._sync_cond.wait_for(lambda: self.sync_count > after, timeout_s)
+        """Read the bus until a SYNC after number `after` has been seen (kernel-timed SYNC only)."""
+        return self.read(lambda: self.sync_count > after, timeout_s)
 
     def sync(self) -> None:
         """Produce one SYNC (a prebuilt frame)."""
@@ -307,19 +307,48 @@ class Master:
             self._bus.send(self._sync_msg)
 
     def wait_feedback(self, timeout_s: float) -> bool:
-        """Block until every node that answered the previous SYNC has answered the last one.
+        """Read the bus until every node that answered the previous SYNC has answered the last one.
 
         Only for a stepped clock: a silent node is waited for once, then no more, so the other
         drives keep getting their SYNC in time.
         """
         target = self.sync_count
         waiting = [link for link in self.links if link.feedback_sync >= target - 1]
-        with self._feedback:
-            return self._feedback.wait_for(
-                lambda: all(link.feedback_sync >= target for link in waiting), timeout_s
-            )
+        return self.read(lambda: all(link.feedback_sync >= target for link in waiting), timeout_s)
 
-    # -- callbacks (CAN notifier thread) ------------------------------------------------------
+    # -- reception in the cyclic phase ------------------------------------------------------------
+    def take_reception(self) -> None:
+        """From now on the calling thread receives, through `read()`: stop canopen's notifier thread."""
+        if self.network.notifier is not None:
+            self.network.notifier.stop(2 * self.network.NOTIFIER_CYCLE + 1.0)
+            self.network.notifier = None
+
+    def give_reception(self) -> None:
+        """Back to canopen's notifier thread (for boot, SDO configuration and shutdown)."""
+        if self.network.notifier is None and self._bus is not None:
+            net = self.network
+            net.notifier = can.Notifier(self._bus, net.listeners, net.NOTIFIER_CYCLE)
+
+    def read(self, until=None, timeout_s: float = 0.0, limit: int = 256) -> bool:
+        """Dispatch the frames the bus holds (at most `limit`) through canopen's listener.
+
+        Without `until`: only what is queued now, never waiting. With `until` (a no-argument
+        predicate): also wait, up to `timeout_s`, for frames until it holds; returns whether it does.
+        The limit bounds the time a flooded bus can take from the cycle; the rest waits its turn.
+        """
+        bus, listeners = self._bus, self.network.listeners
+        deadline = time.monotonic() + (timeout_s if until is not None else 0.0)
+        for _ in range(limit):
+            if until is not None and until():
+                return True
+            msg = bus.recv(max(0.0, deadline - time.monotonic()))
+            if msg is None:  # nothing queued, and no time left to wait
+                break
+            for listener in listeners:
+                listener.on_message_received(msg)
+        return until is None or until()
+
+    # -- callbacks (where frames are dispatched: read() or canopen's notifier) -------------------
     def _heartbeat_cb(self, link: AxisLink):
         def on_heartbeat(can_id: int, data: bytearray, timestamp: float) -> None:
             if data:
@@ -352,9 +381,7 @@ class Master:
             link.statusword = values.get(0x6041, link.statusword)
             if 0x6064 in values:
                 link.actual = values[0x6064]
-                with self._feedback:
-                    link.feedback_sync = self.sync_count
-                    self._feedback.notify_all()
+                link.feedback_sync = self.sync_count
 
         return on_tpdo
 

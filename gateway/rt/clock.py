@@ -1,8 +1,9 @@
 """Clocks of the real-time loop: the monotonic wall clock, or a stepped one for faster-than-real-time runs.
 
-The loop only asks a clock for `now_ns()` and to `sleep_until(deadline_ns)`, so host tests and
-`cellgate demo` can step it as fast as the simulated drives answer (`stepped = True` makes the loop
-wait for every drive's TPDO after each SYNC instead of for the wall clock).
+The loop only asks a clock for `now_ns()`, to `nap_until(t_ns)` (a plain sleep) and to
+`sleep_until(deadline_ns)` (to the microsecond), so host tests and `cellgate demo` can step it as
+fast as the simulated drives answer (`stepped = True` makes the loop wait for every drive's TPDO
+after each SYNC instead of for the wall clock).
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ class Clock(Protocol):
 
     def now_ns(self) -> int: ...
 
+    def nap_until(self, t_ns: int) -> None: ...
+
     def sleep_until(self, deadline_ns: int) -> None: ...
 
     def release(self) -> None: ...
@@ -32,7 +35,7 @@ class MonotonicClock:
     Sleeping alone overshoots by the timer slack and the scheduler's wake-up latency (about 100 us
     p99 here); the last `spin_ns` are burnt on the CPU to hit the deadline within a microsecond.
 
-    Other Python threads of the process (the CAN notifier, simulated drives) would take the GIL
+    Other Python threads of the process (Zenoh callbacks, workers, simulated drives) would take the GIL
     during the spin: from the spin's start until `release()` (called right after the SYNC) the
     interpreter's switch interval is raised to `hold_s`, so the spinning thread keeps the GIL
     through its deadline; `release()` restores `switch_s` for the rest of the cycle.
@@ -47,6 +50,11 @@ class MonotonicClock:
 
     def now_ns(self) -> int:
         return time.monotonic_ns()
+
+    def nap_until(self, t_ns: int) -> None:
+        remaining = t_ns - time.monotonic_ns()
+        if remaining > 0:
+            time.sleep(remaining / 1e9)
 
     def sleep_until(self, deadline_ns: int) -> None:
         now = time.monotonic_ns
@@ -71,6 +79,9 @@ class SteppedClock:
 
     def now_ns(self) -> int:
         return self._now
+
+    def nap_until(self, t_ns: int) -> None:
+        self._now = max(self._now, t_ns)
 
     def sleep_until(self, deadline_ns: int) -> None:
         self._now = max(self._now, deadline_ns)

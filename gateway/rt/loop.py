@@ -1,6 +1,7 @@
 """The real-time loop: one CSP cycle, top to bottom, every cycle_ms.
 
-    next planned sample -> correction -> limit check -> RPDOs -> (deadline) SYNC -> feedback -> supervision
+    next planned sample -> correction -> limit check -> RPDOs -> read -> (deadline) SYNC -> feedback
+    -> supervision
 
 - next planned sample: the playing plan's next sample (job or move) at the playback rate, or the
   held position; an axis whose drive is not enabled is streamed its own actual position, so it
@@ -11,10 +12,14 @@
 - limit check: every axis value is finite and within [min, max], and the plan's sample
   gateway.limit_margin_cycles ahead is too (a limit about to be crossed); a bad target never
   reaches a drive.
-- RPDOs are written before the SYNC of their cycle; the SYNC is sent at the absolute deadline
-  (time.monotonic_ns; sleep to spin_us before it, then spin).
-- feedback: positions and statuswords from the TPDO callbacks; following error against the target
-  that was applied at the SYNC each TPDO answers.
+- RPDOs are written right after the previous SYNC, a whole cycle ahead of their own.
+- read: gateway.read_us (default half a cycle) before the SYNC the loop thread dispatches what the
+  bus received (the previous SYNC's TPDOs, heartbeats, EMCY, SDO replies): while the loop runs no
+  receive thread competes with it for the GIL (Master.take_reception).
+- the SYNC is sent at the absolute deadline (time.monotonic_ns; sleep to spin_us before it, then
+  spin).
+- feedback: positions and statuswords as read; following error against the target that was
+  applied at the SYNC each TPDO answers.
 - supervision: see gateway.supervision; a fault starts a controlled stop of all axes along the
   path (a playback-rate ramp), state FAULT with the cause, the job paused at a recorded index.
 
@@ -104,6 +109,7 @@ class RtLoop:
         self.record = record
         self.on_event = on_event
         self.period_ns = round(cfg.cycle_ms * 1e6)
+        self.read_ns = round(cfg.read_us * 1e3)
         self.cycle_s = cfg.cycle_s
         axes = [cfg.axes[n] for n in AXIS_NAMES]
         self.cpu = [a.counts_per_unit for a in axes]
@@ -166,6 +172,7 @@ class RtLoop:
         gc.freeze()  # everything alive now is never scanned again
         gc_was = gc.isenabled()
         gc.disable()
+        self.master.take_reception()
         try:
             clock = self.clock
             deadline = clock.now_ns() + self.period_ns
@@ -176,6 +183,7 @@ class RtLoop:
                 deadline = self.run_cycle(deadline)
                 n += 1
         finally:
+            self.master.give_reception()
             if gc_was:
                 gc.enable()
             gc.unfreeze()
@@ -235,9 +243,15 @@ class RtLoop:
         if not self._sync_lost:  # after a lost kernel SYNC: no second target before the next SYNC
             master.write_targets(cmd)
         written = clock.now_ns()
+        # late: a kernel SYNC already passed, or the loop's own deadline did
+        late = master.sync_count != synced if master.kernel_sync else written > deadline
+        # 5. read, then SYNC ---------------------------------------------------------------------
+        clock.nap_until(deadline - self.read_ns)
+        read_start = clock.now_ns()
+        master.read()  # the previous SYNC's TPDOs, counted to it: the next SYNC is not sent yet
+        reading = clock.now_ns() - read_start
         if master.kernel_sync:
-            # 5. SYNC from the kernel (socketcan BCM): the cycle follows it; late if one passed already
-            late = master.sync_count != synced
+            # from the kernel (socketcan BCM): the cycle follows the SYNC it reads back
             self._sync_lost = not master.wait_sync(synced, 4 * self.period_ns / 1e9)
             if self._sync_lost:
                 self.stats.missed += 1
@@ -247,10 +261,8 @@ class RtLoop:
             gap = master.sync_count - synced - 1
             if gap > 0:
                 self.stats.missed += gap
-        else:
-            late = written > deadline
+        else:  # produced here at the deadline
             clock.sleep_until(deadline)
-            # 5. SYNC, produced here at the deadline -------------------------------------------
             sent = clock.now_ns()  # the frame is handed to the bus now
             master.sync()
             clock.release()
@@ -294,8 +306,9 @@ class RtLoop:
                 nxt += skipped * self.period_ns
         else:
             stats.consecutive_overruns = 0
-        stats.record(sent - deadline, end - start - (sent - written))
-        self._record(deadline, sent - deadline, end - start - (sent - written))
+        busy = written - start + reading + end - sent
+        stats.record(sent - deadline, busy)
+        self._record(deadline, sent - deadline, busy)
         self.cycle += 1
         return nxt
 

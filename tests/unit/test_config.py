@@ -101,6 +101,14 @@ def test_unknown_key_in_list_item_section():
             "can.interface: Input should be 'virtual', 'socketcan' or 'udp_multicast'",
         ),
         ({"cycle_ms": 0.1}, "cycle_ms: Input should be greater than or equal to 0.5"),
+        (
+            {"gateway": {"read_us": 150.0}},
+            "gateway.read_us = 150 must lie between gateway.spin_us (200) and the cycle (2000 us)",
+        ),
+        (
+            {"cycle_ms": 0.5, "gateway": {"spin_us": 300.0}},
+            "gateway.read_us = 250 (half the cycle) must lie between gateway.spin_us (300)",
+        ),
     ],
 )
 def test_value_errors(changes, expected):

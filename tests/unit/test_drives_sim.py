@@ -270,6 +270,28 @@ def test_loss_of_sync_faults_in_csp_when_enabled(cell):
     assert drive.state is State.FAULT and drive.error_code == 0x8700
 
 
+def test_drives_clock_wakes_mid_cycle_while_syncs_come(cell, monkeypatch):
+    """The watchdogs run half a SYNC period after a SYNC, never with one (a master's SYNC shares the CPUs)."""
+    _cfg, drives, master = cell
+    drive = drives["X"]
+    polls: list[float] = []
+    poll = drive.poll
+    monkeypatch.setattr(drive, "poll", lambda now: (polls.append(time.monotonic()), poll(now)))
+    period = drive.sync_period
+    syncs: list[float] = []
+    next_sync = time.monotonic()
+    while len(syncs) < 40:  # SYNCs at the drive's period, on absolute deadlines
+        next_sync += period
+        time.sleep(max(0.0, next_sync - time.monotonic()))
+        master.net.sync.transmit()
+        syncs.append(time.monotonic())
+    inside = [t for t in polls if syncs[5] < t < syncs[-1]]
+    assert len(inside) >= 5
+    for t in inside:
+        since = t - max(s for s in syncs if s < t)
+        assert 0.25 * period < since < 0.9 * period, f"a poll {since / period:.2f} periods after a SYNC"
+
+
 def test_profile_position_mode(cell):
     _, drives, master = cell
     node, drive = master.nodes["X"], drives["X"]

@@ -9,6 +9,7 @@ feedback-loss limits are relaxed so a stalled test machine does not fake a fault
 from __future__ import annotations
 
 import itertools
+import threading
 import time
 from dataclasses import dataclass
 
@@ -119,6 +120,21 @@ def test_enable_holds_every_axis_and_configures_drives(cell):
     assert gw.master.links[2].node.sdo[0x607D][2].raw == round(
         cfg.axes["B1"].max * cfg.axes["B1"].counts_per_unit
     )
+
+
+def test_the_loop_thread_reads_the_bus_in_the_cyclic_phase(cell):
+    _cfg, _drives, gw = cell()
+    master = gw.master
+    assert master.network.notifier is None  # no receive thread competes with the loop for the GIL
+    readers: set[str] = set()
+    for pdo_map in master.links[0].node.tpdo.map.values():
+        if pdo_map.enabled:
+            pdo_map.add_callback(lambda _map: readers.add(threading.current_thread().name))
+    time.sleep(0.2)
+    # TPDOs dispatched before the next SYNC is produced: each is counted to the SYNC it answered
+    assert readers == {"rt-loop"}
+    gw.deactivate()
+    assert master.network.notifier is not None  # boot and SDO outside the cyclic phase
 
 
 def test_job_ends_at_plan_end_and_record_stays_within_limits(cell):

@@ -1,6 +1,7 @@
 """Benchmark of the gateway's real-time loop: master, PDO traffic and SYNC for five axes, on the host.
 
-    python tools/bench/rt_loop.py [--seconds N] [--rt-priority P] [--drives process|thread] [--trace DIR]
+    python tools/bench/rt_loop.py [--seconds N] [--rt-priority P] [--drives process|thread]
+        [--spin-us US] [--read-us US] [--trace DIR]
 
 For each cycle (2 ms, then 1 ms) the gateway's own Master and RtLoop boot, configure and enable the
 simulated drives, then stream moves back and forth on every axis for N seconds (default 60). The drives
@@ -89,7 +90,7 @@ def run(
     seconds: float,
     rt_priority: int,
     in_process: bool,
-    spin_us: float | None,
+    timing: dict,
     trace: Path | None = None,
 ) -> dict:
     cfg = load_config(
@@ -103,7 +104,7 @@ def run(
                 "overrun_limit": 1000000,
                 "feedback_loss_cycles": 1000000,
                 "enable_timeout_s": 2.0,  # the benchmark measures the cycle, not the enable latency
-                **({"spin_us": spin_us} if spin_us is not None else {}),
+                **timing,
             },
             "drives": {"sync_loss_periods": SYNC_LOSS_PERIODS},
         }
@@ -187,6 +188,9 @@ def main() -> None:
         "--spin-us", type=float, help="spin this long before each SYNC, us (default gateway.spin_us)"
     )
     parser.add_argument(
+        "--read-us", type=float, help="read the bus this long before each SYNC, us (default gateway.read_us)"
+    )
+    parser.add_argument(
         "--trace",
         type=Path,
         metavar="DIR",
@@ -212,7 +216,7 @@ def main() -> None:
             args.seconds,
             args.rt_priority,
             in_process,
-            args.spin_us,
+            {k: v for k, v in (("spin_us", args.spin_us), ("read_us", args.read_us)) if v is not None},
             args.trace / f"rt_loop_{c:g}ms.csv" if args.trace else None,
         )
         for c in args.cycle_ms
