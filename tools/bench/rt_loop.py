@@ -16,14 +16,18 @@ Prints one JSON object:
 
 jitter: |SYNC send time - its ideal time|; late: cycles whose RPDOs were not all written by their
 SYNC's ideal time; missed: cycle slots without a SYNC; cpu_share: the loop thread's CPU time over
-wall time (the spin before each deadline is most of it). The virtual bus has no bit time: the
-bus budget (gateway.busload) is reported beside, and says 1 ms does not fit five axes on 1 Mbit/s.
+wall time (the spin before each deadline is most of it); host_steal_ms: CPU time the hypervisor
+took from this machine during the measurement (/proc/stat steal; null where there is none to
+read): on a virtual machine the SYNCs that went late or missing are mostly there. The virtual
+bus has no bit time: the bus budget (gateway.busload) is reported beside, and says 1 ms does not
+fit five axes on 1 Mbit/s.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import threading
 import time
@@ -75,6 +79,15 @@ def start_drives(cfg, in_process: bool):
         return DriveSet(cfg, can.Bus(interface="virtual", channel=cfg.can.channel)).start()
     args = ["--bus", f"udp_multicast:{GROUP}", "--cycle-ms", f"{cfg.cycle_ms:g}"]
     return spawn([*args, "--sync-loss-periods", str(SYNC_LOSS_PERIODS)])[0]
+
+
+def host_steal_ms() -> int | None:
+    """CPU time the hypervisor took from this virtual machine, all CPUs, ms (/proc/stat "steal")."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+        return int(fields[8]) * 1000 // os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def stop_drives(drives) -> None:
@@ -132,8 +145,10 @@ def run(
         loop.start_job(Job("bench", back_and_forth(cfg, loop.current_q(), seconds + 1.0), id=1))
         time.sleep(0.5)
         loop.stats = CycleStats(capacity=int(seconds / cfg.cycle_s) + 1000)
+        steal0 = host_steal_ms()
         time.sleep(seconds)
         summary = loop.stats.summary()
+        steal = host_steal_ms()
         if trace is not None:
             jitter, busy = loop.stats.history()
             np.savetxt(
@@ -164,6 +179,7 @@ def run(
         "scheduling": loop.scheduling,
         "moving_at_end": moving,
         "fault": fault,
+        "host_steal_ms": None if steal is None or steal0 is None else steal - steal0,
     }
 
 
