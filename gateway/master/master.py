@@ -26,6 +26,7 @@ import logging
 import struct
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
@@ -329,7 +330,7 @@ class Master:
             net = self.network
             net.notifier = can.Notifier(self._bus, net.listeners, net.NOTIFIER_CYCLE)
 
-    def read(self, until=None, timeout_s: float = 0.0, limit: int = 256) -> bool:
+    def read(self, until: Callable[[], bool] | None = None, timeout_s: float = 0.0, limit: int = 256) -> bool:
         """Dispatch the frames the bus holds (at most `limit`) through canopen's listener.
 
         Without `until`: only what is queued now, never waiting. With `until` (a no-argument

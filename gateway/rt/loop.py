@@ -245,7 +245,7 @@ class RtLoop:
         written = clock.now_ns()
         # late: a kernel SYNC already passed, or the loop's own deadline did
         late = master.sync_count != synced if master.kernel_sync else written > deadline
-        # 5. read, then SYNC ---------------------------------------------------------------------
+        # 5. read, 6. SYNC ------------------------------------------------------------------------
         clock.nap_until(deadline - self.read_ns)
         read_start = clock.now_ns()
         master.read()  # the previous SYNC's TPDOs, counted to it: the next SYNC is not sent yet
@@ -266,7 +266,7 @@ class RtLoop:
             sent = clock.now_ns()  # the frame is handed to the bus now
             master.sync()
             clock.release()
-        # 6. feedback --------------------------------------------------------------------------
+        # 7. feedback --------------------------------------------------------------------------
         if clock.stepped:
             master.wait_feedback(self.feedback_wait_s)
         for i, link in enumerate(links):
@@ -274,7 +274,7 @@ class RtLoop:
             # a TPDO samples at its SYNC: the response to the previous SYNC's target
             applied = self._hist[(link.feedback_sync - 1) % _HIST][i]
             self.ferr[i] = (applied - link.actual) / self.cpu[i]
-        # 7. supervision ---------------------------------------------------------------------------
+        # 8. supervision ---------------------------------------------------------------------------
         stats = self.stats
         fault = (
             bad

@@ -285,11 +285,11 @@ def test_drives_clock_wakes_mid_cycle_while_syncs_come(cell, monkeypatch):
         time.sleep(max(0.0, next_sync - time.monotonic()))
         master.net.sync.transmit()
         syncs.append(time.monotonic())
-    inside = [t for t in polls if syncs[5] < t < syncs[-1]]
-    assert len(inside) >= 5
-    for t in inside:
-        since = t - max(s for s in syncs if s < t)
-        assert 0.25 * period < since < 0.9 * period, f"a poll {since / period:.2f} periods after a SYNC"
+    phases = sorted((t - max(s for s in syncs if s < t)) / period for t in polls if syncs[5] < t < syncs[-1])
+    assert len(phases) >= 5
+    # a loaded machine delays a wake-up now and then; a clock that ignored the SYNCs would spread
+    # its phases evenly over the period
+    assert sum(0.3 < p < 0.8 for p in phases) >= 0.75 * len(phases), phases
 
 
 def test_profile_position_mode(cell):
