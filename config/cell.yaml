@@ -71,3 +71,6 @@ correction:                   # online correction from vision (BRIEF section 4)
   max_future_s: 0.05
   max_jump_mm: 25.0           # implausible deviation: rejected
   max_jump_deg: 2.0
+  agree_mm: 0.5               # applied only if the nacelle pose it implies agrees with those
+  agree_deg: 0.1              # of the agree_count - 1 images before it
+  agree_count: 3

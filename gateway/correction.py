@@ -27,15 +27,19 @@ change): only the axis direction is corrected, and the vision's roll (null) is n
 Deviation epsilon: |p_m - p_p| (mm, in B) and the angle between d_m and d_p (deg). Decisions, in
 order: invalid (flagged or non-finite), stale (stamp older than max_age_s), from the future (beyond
 max_future_s), before the current plan (taken before the last replan), while a previous correction
-is still blending in, implausible jump (beyond max_jump_mm / max_jump_deg), below threshold (both
-under threshold_mm and threshold_deg). Otherwise nT is accepted, scaled down along its screw motion
-(about the current target) to max_step_mm / max_step_deg, and to what is left of max_total_mm /
-max_total_deg of the composed correction (measured at the uncorrected current target).
+is still blending in, implausible jump (beyond max_jump_mm / max_jump_deg), inconsistent (the
+nacelle pose it implies, N_true, differs from one implied by the agree_count - 1 measurements before
+it by more than agree_mm / agree_deg at the current target, or there are not that many yet: the
+nacelle does not move, so good measurements agree, and a wrong detection is never applied), below
+threshold (both under threshold_mm and threshold_deg). Otherwise nT is accepted, scaled down along
+its screw motion (about the current target) to max_step_mm / max_step_deg, and to what is left of
+max_total_mm / max_total_deg of the composed correction (measured at the uncorrected current target).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -92,6 +96,8 @@ class Decision:
     reason: "accepted", "accepted, clipped to ..." or why it was rejected (one line, for the log).
     deviation_mm, deviation_deg: epsilon at the stamp (NaN if not computed).
     index: plan sample at the stamp (None if not computed).
+    nacelle: the true nacelle pose N_true (4x4, frame A) this measurement implies (None if not
+      computed): pass it in `previous` with the next measurements.
     """
 
     accepted: bool
@@ -100,6 +106,7 @@ class Decision:
     deviation_mm: float = math.nan
     deviation_deg: float = math.nan
     index: int | None = None
+    nacelle: np.ndarray | None = None
 
 
 def evaluate(
@@ -108,11 +115,14 @@ def evaluate(
     plan_start: float,
     now: float,
     cfg: CellConfig,
+    previous: Sequence[np.ndarray] = (),
 ) -> Decision:
     """Decide on one measurement and compute the bounded correction (see the module docstring).
 
     plan_start: the time (same clock as the stamps) at which plan sample 0 was commanded.
     now: the current time on that clock.
+    previous: N_true implied by the measurements before this one (their Decision.nacelle), newest
+      last; the newest correction.agree_count - 1 of them are checked.
     """
     c = cfg.correction
     m = measurement
@@ -130,19 +140,21 @@ def evaluate(
     if t_plan < 0.0:
         return Decision(False, f"stale: stamp is {-t_plan:.3f} s before the current plan began")
     index = plan.index_at(t_plan)
-    if index < plan.settled_index:
-        return Decision(
-            False,
-            f"busy: the previous correction blends in until t = {plan.t[plan.settled_index]:.3f} s",
-            index=index,
-        )
     A_p = pose_transforms(plan.pose_at(t_plan))
     believed = plan.correction @ nacelle_transform(cfg)
     B_p = np.linalg.inv(believed) @ A_p
     d_p, d_m = B_p[:3, 0], m.axis()
     dev_mm = float(np.linalg.norm(np.asarray(m.position_mm) - B_p[:3, 3]))
     dev_deg = math.degrees(math.atan2(np.linalg.norm(np.cross(d_p, d_m)), float(d_p @ d_m)))
-    seen = {"deviation_mm": dev_mm, "deviation_deg": dev_deg, "index": index}
+    B_m = homogeneous(_swing(d_p, d_m) * Rotation.from_matrix(B_p[:3, :3]), m.position_mm)
+    N_true = A_p @ np.linalg.inv(B_m)
+    seen = {"deviation_mm": dev_mm, "deviation_deg": dev_deg, "index": index, "nacelle": N_true}
+    if index < plan.settled_index:
+        return Decision(
+            False,
+            f"busy: the previous correction blends in until t = {plan.t[plan.settled_index]:.3f} s",
+            **seen,
+        )
     if dev_mm > c.max_jump_mm or dev_deg > c.max_jump_deg:
         return Decision(
             False,
@@ -150,6 +162,24 @@ def evaluate(
             f"max_jump_mm = {c.max_jump_mm:g} / max_jump_deg = {c.max_jump_deg:g}",
             **seen,
         )
+    centre = A_p[:3, 3]
+    wanted = c.agree_count - 1
+    if len(previous) < wanted:
+        return Decision(
+            False,
+            f"inconsistent: {len(previous)} earlier measurement(s) to agree with, "
+            f"agree_count = {c.agree_count}",
+            **seen,
+        )
+    for k, other in enumerate(reversed(previous[len(previous) - wanted :]), 1):
+        apart_mm, apart_deg = step_size(N_true @ np.linalg.inv(other), centre)
+        if apart_mm > c.agree_mm or apart_deg > c.agree_deg:
+            return Decision(
+                False,
+                f"inconsistent: {apart_mm:.3f} mm / {apart_deg:.4f} deg from the measurement {k} before, "
+                f"beyond agree_mm = {c.agree_mm:g} / agree_deg = {c.agree_deg:g}",
+                **seen,
+            )
     if dev_mm < c.threshold_mm and dev_deg < c.threshold_deg:
         return Decision(
             False,
@@ -157,9 +187,7 @@ def evaluate(
             f"and {dev_deg:.4f} deg < {c.threshold_deg:g} deg",
             **seen,
         )
-    B_m = homogeneous(_swing(d_p, d_m) * Rotation.from_matrix(B_p[:3, :3]), m.position_mm)
-    nT = A_p @ np.linalg.inv(B_m) @ B_p @ np.linalg.inv(A_p)
-    centre = A_p[:3, 3]
+    nT = N_true @ B_p @ np.linalg.inv(A_p)
     nT, notes = _bounded(nT, centre, plan.correction, c)
     if nT is None:
         return Decision(False, f"exhausted: {notes}", **seen)

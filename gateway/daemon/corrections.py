@@ -3,7 +3,8 @@
 `cell/<id>/vision/pose` samples are decoded as VisionPose (a payload that fails validation is
 counted and logged, never acted on) and kept newest-only. A worker thread (never the cycle) takes
 the newest one while the job's path streams at full rate, asks gateway.correction.evaluate for a
-bounded correction against the planned pose at the image's stamp, and, if accepted, has
+bounded correction against the planned pose at the image's stamp (and the nacelle poses the job's
+previous measurements implied: a measurement that disagrees is not applied), and, if accepted, has
 gateway.trajectory.replan blend it into the rest of the plan from a sample a little ahead of the
 loop (`lead_s`), which the loop swaps in when it gets there. Counters and the last reason go into
 the gateway's status (`corrections`).
@@ -14,6 +15,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -31,6 +33,8 @@ class CorrectionWorker:
         self.model = VisionPose
         self.lead_s = lead_s
         self._latest = None
+        self._previous: tuple[int, deque] = (-1, deque())
+        """(job id, the nacelle poses N_true the job's last measurements implied, newest last)."""
         self._wake = threading.Condition()
         self._stop = False
         self._sub = session.declare_subscriber(KeySpace(gateway.cfg.cell_id).vision_pose, self._on_sample)
@@ -81,13 +85,23 @@ class CorrectionWorker:
                 self._count("skipped", "not streaming the job's path at full rate")
                 continue
             plan, now = pb.plan, time.time()
+            if self._previous[0] != job.id:
+                self._previous = (job.id, deque(maxlen=cfg.correction.agree_count))
+            previous = self._previous[1]
             try:
                 decision = evaluate(
-                    Measurement.from_message(pose.model_dump()), plan, now - u * plan.dt, now, cfg
+                    Measurement.from_message(pose.model_dump()),
+                    plan,
+                    now - u * plan.dt,
+                    now,
+                    cfg,
+                    list(previous),
                 )
             except ValueError as exc:
                 self._count("rejected", str(exc))
                 continue
+            if decision.nacelle is not None:
+                previous.append(decision.nacelle)
             if not decision.accepted:
                 self._count("rejected", decision.reason)
                 continue

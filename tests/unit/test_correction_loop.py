@@ -5,6 +5,7 @@ The end of the path must land on the true nacelle axis (brief section 11: 0.5 mm
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -21,6 +22,7 @@ def test_closed_loop_lands_on_the_true_axis(cfg):
     plan, plan_start = plan_path(cfg), 0.0
     k, now = 0, 0.0
     applied = rejected = 0
+    before = deque(maxlen=cfg.correction.agree_count)  # as gateway.daemon.corrections keeps them
     period, latency, ahead = 50, 0.05, 15  # a frame every 0.1 s, results 50 ms late, switch 30 ms ahead
     while True:
         k += period
@@ -36,7 +38,9 @@ def test_closed_loop_lands_on_the_true_axis(cfg):
             yaw_deg=math.degrees(math.atan2(d[1], d[0])) + rng.normal(0.0, 0.005),
         )
         now = stamp + latency
-        decision = evaluate(m, plan, plan_start, now, cfg)
+        decision = evaluate(m, plan, plan_start, now, cfg, list(before))
+        if decision.nacelle is not None:
+            before.append(decision.nacelle)
         if not decision.accepted:
             rejected += 1
             continue

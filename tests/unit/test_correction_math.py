@@ -19,6 +19,13 @@ START = 1000.0  # clock time at which plan sample 0 was commanded
 
 
 @pytest.fixture(scope="module")
+def cfg(cfg):
+    """The default cell deciding on each measurement alone (agree_count 1): the agreement of
+    consecutive measurements is tested on its own below."""
+    return cfg.model_copy(update={"correction": cfg.correction.model_copy(update={"agree_count": 1})})
+
+
+@pytest.fixture(scope="module")
 def plan(cfg):
     return plan_path(cfg)
 
@@ -145,6 +152,36 @@ def test_measurement_before_the_plan_and_during_a_blend(plan, cfg):
     m2 = seen(new, N_true, new.settled_index // 2, start2)
     d2 = evaluate(m2, new, start2, m2.stamp, cfg)
     assert d2.reason.startswith("busy: the previous correction blends in")
+
+
+def test_a_measurement_that_disagrees_with_the_ones_before_is_not_applied(plan, cfg):
+    """The nacelle does not move: good images imply the same N_true, a wrong detection does not."""
+    pair = cfg.model_copy(update={"correction": cfg.correction.model_copy(update={"agree_count": 2})})
+    N_true = true_nacelle(cfg)
+
+    def decide(m, k, previous=()):
+        return evaluate(m, plan, START, START + plan.t[k], pair, list(previous))
+
+    first = decide(seen(plan, N_true, 400), 400)
+    assert not first.accepted and first.reason.startswith("inconsistent: 0 earlier measurement(s)")
+    assert first.nacelle is not None
+    # the same nacelle seen later along the path: consistent, and N_true is recovered
+    again = decide(seen(plan, N_true, 420), 420, [first.nacelle])
+    assert again.accepted, again.reason
+    assert np.allclose(again.nacelle, first.nacelle, atol=1e-6)
+    # a detection 0.3 deg off in yaw, within max_jump_deg: refused, and it does not poison the next
+    bad = decide(seen(plan, true_nacelle(cfg, yaw=0.6), 440), 440, [again.nacelle])
+    assert not bad.accepted and bad.correction is None
+    assert bad.reason.startswith("inconsistent: ") and "agree_deg = 0.1" in bad.reason, bad.reason
+    after = decide(seen(plan, N_true, 460), 460, [bad.nacelle])
+    assert after.reason.startswith("inconsistent: ")  # checked against the outlier just before it
+    assert decide(seen(plan, N_true, 480), 480, [after.nacelle]).accepted
+    # agree_count 3: the outlier two measurements back still blocks
+    three = pair.model_copy(update={"correction": pair.correction.model_copy(update={"agree_count": 3})})
+    d = evaluate(
+        seen(plan, N_true, 480), plan, START, START + plan.t[480], three, [bad.nacelle, after.nacelle]
+    )
+    assert d.reason.startswith("inconsistent: ") and "2 before" in d.reason, d.reason
 
 
 def test_step_and_total_bounds_clip_the_correction(plan, cfg):
