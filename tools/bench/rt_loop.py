@@ -41,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from drives.driveset import DriveSet
 from gateway.busload import bus_load
 from gateway.canbus import foreign_interfaces
-from gateway.config import AXIS_NAMES, load_config
+from gateway.config import AXIS_NAMES, ConfigError, load_config
 from gateway.master import Master, MasterError
 from gateway.master.layout import LAYOUTS
 from gateway.rt.clock import set_threads_realtime
@@ -226,17 +226,21 @@ def main() -> None:
     in_process = args.drives == "thread"
     if args.trace is not None:
         args.trace.mkdir(parents=True, exist_ok=True)
-    out = {
-        f"{c:g}ms": run(
-            c,
-            args.seconds,
-            args.rt_priority,
-            in_process,
-            {k: v for k, v in (("spin_us", args.spin_us), ("read_us", args.read_us)) if v is not None},
-            args.trace / f"rt_loop_{c:g}ms.csv" if args.trace else None,
-        )
-        for c in args.cycle_ms
-    }
+    try:
+        out = {
+            f"{c:g}ms": run(
+                c,
+                args.seconds,
+                args.rt_priority,
+                in_process,
+                {k: v for k, v in (("spin_us", args.spin_us), ("read_us", args.read_us)) if v is not None},
+                args.trace / f"rt_loop_{c:g}ms.csv" if args.trace else None,
+            )
+            for c in args.cycle_ms
+        }
+    except ConfigError as exc:  # e.g. --read-us outside (spin_us, cycle)
+        print(f"rt_loop: {exc}", file=sys.stderr)
+        sys.exit(2)
     out["drives"] = how
     print(json.dumps(out))
 
