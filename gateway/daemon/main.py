@@ -96,8 +96,8 @@ def run_daemon(cfg: CellConfig, stop: threading.Event | None = None, sim_drives:
         corrections = CorrectionWorker(gateway, session)
         if cfg.gateway.rt_priority > 0:
             # A helper thread preempted while it holds the GIL stalls the loop (priority inversion
-            # through the GIL): the CAN notifiers, the simulated drives and the workers run just
-            # below the loop's priority.
+            # through the GIL): Zenoh's threads, the workers and the simulated drives' threads run
+            # just below the loop's priority (the loop itself reads the CAN bus).
             set_threads_realtime(cfg.gateway.rt_priority - 1, skip={gateway.loop_thread_id})
         log.info(
             "ready",

@@ -115,9 +115,9 @@ def set_threads_realtime(priority: int, skip: set[int] = frozenset()) -> int:
     """SCHED_FIFO at `priority` for every other live Python thread of this process (by native id).
 
     A thread that holds the GIL and is preempted by another process stalls the loop thread (a
-    priority inversion through the GIL): giving the CAN notifier and the helper threads a real-time
-    priority just below the loop's avoids it. Returns how many threads were changed (0 without
-    permission).
+    priority inversion through the GIL): giving the helper threads (Zenoh, workers, simulated
+    drives) a real-time priority just below the loop's avoids it. Returns how many threads were
+    changed (0 without permission).
     """
     import threading
 
