@@ -17,6 +17,8 @@ import can
 from gateway.config.bus import CanConfig
 
 _SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+MULTICAST_GROUP = "239.74.163.2"
+"""The udp_multicast channel the project's tools use (python-can's default IPv4 group)."""
 
 
 def open_bus(cfg: CanConfig) -> can.BusABC:

@@ -40,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from drives.driveset import DriveSet
 from gateway.busload import bus_load
-from gateway.canbus import foreign_interfaces
+from gateway.canbus import MULTICAST_GROUP, foreign_interfaces
 from gateway.config import AXIS_NAMES, ConfigError, load_config
 from gateway.master import Master, MasterError
 from gateway.master.layout import LAYOUTS
@@ -51,7 +51,6 @@ from gateway.trajectory import Plan, plan_joint_move
 from tools import netns
 from tools.cli.commands.drives import spawn
 
-GROUP = "239.74.163.2"  # the udp_multicast channel (python-can's default IPv4 group)
 SYNC_LOSS_PERIODS = 1000
 
 
@@ -77,7 +76,7 @@ def start_drives(cfg, in_process: bool):
     """The simulated drives: a DriveSet here, or a `cellgate drives` process (returns its Popen)."""
     if in_process:
         return DriveSet(cfg, can.Bus(interface="virtual", channel=cfg.can.channel)).start()
-    args = ["--bus", f"udp_multicast:{GROUP}", "--cycle-ms", f"{cfg.cycle_ms:g}"]
+    args = ["--bus", f"udp_multicast:{MULTICAST_GROUP}", "--cycle-ms", f"{cfg.cycle_ms:g}"]
     return spawn([*args, "--sync-loss-periods", str(SYNC_LOSS_PERIODS)])[0]
 
 
@@ -111,7 +110,7 @@ def run(
             "cycle_ms": cycle_ms,
             "can": {"interface": "virtual", "channel": f"bench-{cycle_ms}"}
             if in_process
-            else {"interface": "udp_multicast", "channel": GROUP},
+            else {"interface": "udp_multicast", "channel": MULTICAST_GROUP},
             "gateway": {
                 "rt_priority": rt_priority,
                 "overrun_limit": 1000000,

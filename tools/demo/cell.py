@@ -17,6 +17,7 @@ import numpy as np
 import yaml
 
 from drives.plant import CalibrationError, CellPlant
+from gateway.canbus import MULTICAST_GROUP
 from gateway.config import AXIS_NAMES, CellConfig, load_config
 from gateway.daemon.client import DaemonClient, DaemonError
 from gateway.kinematics import JointSpace
@@ -39,9 +40,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-MULTICAST_GROUP = "239.74.163.2"
 
 
 def demo_config(base: CellConfig, workdir: Path, drives_process: bool = False) -> Path:
