@@ -61,8 +61,8 @@ trajectory:
     beta_deg: 0.0
 
 correction:                   # online correction from vision (BRIEF section 4)
-  threshold_mm: 0.2           # no correction below both thresholds
-  threshold_deg: 0.02
+  threshold_mm: 0.05          # a correction goes out when the estimate moves the path's end this far
+  threshold_deg: 0.005
   max_step_mm: 5.0            # authority per measurement
   max_step_deg: 0.5
   max_total_mm: 15.0          # authority in total
@@ -71,6 +71,12 @@ correction:                   # online correction from vision (BRIEF section 4)
   max_future_s: 0.05
   max_jump_mm: 25.0           # implausible deviation: rejected
   max_jump_deg: 2.0
-  agree_mm: 0.5               # applied only if the nacelle pose it implies agrees with those
-  agree_deg: 0.1              # of the agree_count - 1 images before it
-  agree_count: 3
+  prior_mm: 10.0              # 1 sigma of the calibration itself (the estimator's prior)
+  prior_deg: 1.0
+  outlier_p: 0.001            # chi-square test of each pose against the nacelle estimate
+  min_poses: 3                # agreeing poses before the estimate steers the plan
+  final_align: true           # one alignment at rest after the path
+  final_mm: 0.1
+  final_deg: 0.01
+  final_dwell_s: 1.0
+  final_max_moves: 3

@@ -186,11 +186,13 @@ def align(
     report: Callable[[AlignStep], None] | None = None,
     max_step_deg: float = 12.0,
     timeout_s: float = 10.0,
+    cancelled: Callable[[], bool] = lambda: False,
 ) -> AlignResult:
     """Measure, turn the panel about the drilling point, repeat until the tilt is within tolerance.
 
     Returns an AlignResult (never raises for an invalid measurement, an unreachable pose or a motion
-    failure: those end the loop with converged False and the reason). `report` gets every step.
+    failure: those end the loop with converged False and the reason). `report` gets every step;
+    `cancelled` is asked before every measurement and move (the daemon's abort).
     """
     steps: list[AlignStep] = []
     pose = np.asarray(motion.current_pose(), float)
@@ -199,6 +201,8 @@ def align(
         return AlignResult(converged, tilt, np.asarray(motion.current_pose(), float), reason, steps)
 
     for k in range(max_steps + 1):
+        if cancelled():
+            return stop(False, None, f"step {k}: cancelled by abort")
         try:
             msg = normals.measure(timeout_s)
         except TimeoutError as exc:
@@ -225,6 +229,8 @@ def align(
         steps.append(AlignStep(k, msg.tilt_deg, msg.residual_mm, pose, target))
         if report:
             report(steps[-1])
+        if cancelled():
+            return stop(False, msg.tilt_deg, f"step {k}: cancelled by abort")
         try:
             motion.move_to(target, timeout_s)
         except (TimeoutError, RuntimeError, ValueError) as exc:

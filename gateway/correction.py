@@ -1,45 +1,30 @@
-"""Online correction (BRIEF section 4, paper 000 eq. 13): from a vision pose to a bounded transform nT.
+"""Online correction (BRIEF section 4, paper 000 eq. 13): from vision poses to a bounded transform nT.
 
-Pure math: no Zenoh, no CAN, no clock. The daemon hands in a measurement, the running plan, the
-time at which that plan's sample 0 was commanded, and the current time; it gets back a Decision
-(accepted with the 4x4 transform nT to pass to gateway.trajectory.replan, or rejected with a reason).
+Pure math: no Zenoh, no CAN, no clock. The daemon checks each measurement (`refusal`), turns it into
+an observation of the nacelle (`observation`, with the target pose the plan commanded at the
+image's stamp), fuses it in the job's `gateway.estimator.NacelleEstimator`, and asks
+`next_correction` for the step that carries the running plan onto the estimate.
 
 Frames and the math. Let A_T_B be the nacelle calibration (eq. 8) and C the composition of the
-corrections applied so far (plan.correction), so the plan believes the nacelle is at N = C A_T_B.
-At the image's stamp the plan commanded the target pose A_p (interpolated in the plan's time history
-at the stamp, not at the arrival: the image shows where the target was then). In the believed
-nacelle frame that pose is B_p = N^-1 A_p: where the standard path wants the target. The camera
-measures the target in the true nacelle frame, B_m = N_true^-1 A_p, so N_true = A_p B_m^-1, and the
-correction that carries the believed nacelle onto the true one, applied on the left of the rest of
-the path ({nA_i} = nT {(n-1)A_i}, eq. 13), is
+corrections applied so far (plan.correction), so the plan believes the nacelle is at C A_T_B. The
+nacelle really is at A_T_B E (E estimated from all the job's images). The plan should believe
+C* A_T_B = A_T_B E, so C* = A_T_B E A_T_B^-1 (`target_correction`), and the step applied on the
+left of the rest of the path ({nA_i} = nT {(n-1)A_i}, eq. 13) is nT = C* C^-1. It turns the rest of
+the path about the nacelle as a calibration error of yaw or pitch does (0.1 deg moves the end of
+3 m by 5 mm).
 
-    nT = N_true N^-1 = A_p B_m^-1 B_p A_p^-1.
+Roll: a rotationally symmetric target gives no roll and the platform cannot make one; the
+estimator's E has no roll, and the vision's roll (null) is never used.
 
-It moves the current target by the measured position deviation and turns the rest of the path about
-the current target by the measured axis deviation, so the far end of the path moves most, as a
-calibration error of the nacelle's yaw or pitch does (0.1 deg moves the end of 3 m by 5 mm).
-
-Roll: a rotationally symmetric target gives no roll and the platform cannot make one. B_m's
-orientation is therefore the planned one B_p turned by the smallest rotation that takes the planned
-engine axis d_p = R_p e_x onto the measured one d_m = RotZ(yaw) RotY(pitch) e_x (which roll does not
-change): only the axis direction is corrected, and the vision's roll (null) is never used.
-
-Deviation epsilon: |p_m - p_p| (mm, in B) and the angle between d_m and d_p (deg). Decisions, in
-order: invalid (flagged or non-finite), stale (stamp older than max_age_s), from the future (beyond
-max_future_s), before the current plan (taken before the last replan), while a previous correction
-is still blending in, implausible jump (beyond max_jump_mm / max_jump_deg), inconsistent (the
-nacelle pose it implies, N_true, differs from one implied by the agree_count - 1 measurements before
-it by more than agree_mm / agree_deg at the current target, or there are not that many yet: the
-nacelle does not move, so good measurements agree, and a wrong detection is never applied), below
-threshold (both under threshold_mm and threshold_deg). Otherwise nT is accepted, scaled down along
-its screw motion (about the current target) to max_step_mm / max_step_deg, and to what is left of
-max_total_mm / max_total_deg of the composed correction (measured at the uncorrected current target).
+A step goes out when it would move the path's end by at least threshold_mm or threshold_deg (so
+an estimate that stands still never makes the loop hunt); it is scaled down along its screw motion
+(about the current target) to max_step_mm / max_step_deg, and to what is left of max_total_mm /
+max_total_deg of the composed correction (measured at the uncorrected current target).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -48,6 +33,7 @@ from scipy.spatial.transform import Rotation
 
 from gateway.config import CellConfig
 from gateway.config.correction import CorrectionConfig
+from gateway.estimator import Observation, default_sigma
 from gateway.trajectory import Plan
 from gateway.trajectory.path import homogeneous, nacelle_transform, pose_transforms
 
@@ -61,6 +47,8 @@ class Measurement:
     pitch_deg: float
     yaw_deg: float
     valid: bool = True
+    sigma: tuple[float, ...] | None = None
+    """1-sigma of (x, y, z mm, pitch, yaw deg) as the vision service reported it, if it did."""
 
     @classmethod
     def from_message(cls, msg: dict[str, Any]) -> Measurement:
@@ -70,12 +58,18 @@ class Measurement:
             position = tuple(float(v) for v in msg["position_mm"])
             if len(position) != 3 or len(rpy) != 3:
                 raise ValueError("position_mm and rpy_deg must have 3 values each")
+            sigma = msg.get("sigma")
+            if sigma is not None:
+                sigma = (*(float(v) for v in sigma["position_mm"]), *(float(v) for v in sigma["rpy_deg"][1:]))
+                if len(sigma) != 5:
+                    raise ValueError("sigma has position_mm (3) and rpy_deg (3, roll null)")
             return cls(
                 stamp=float(msg["stamp"]),
                 position_mm=position,
                 pitch_deg=float(rpy[1]),
                 yaw_deg=float(rpy[2]),
                 valid=bool(msg.get("valid", True)),
+                sigma=sigma,
             )
         except KeyError as exc:
             raise ValueError(f"vision pose message: missing key {exc.args[0]!r}") from None
@@ -88,110 +82,55 @@ class Measurement:
         return np.array([math.cos(p) * math.cos(y), math.cos(p) * math.sin(y), -math.sin(p)])
 
 
-@dataclass(frozen=True)
-class Decision:
-    """What to do with one measurement.
-
-    accepted: apply `correction` (4x4, frame A) with replan(plan, index_now, correction).
-    reason: "accepted", "accepted, clipped to ..." or why it was rejected (one line, for the log).
-    deviation_mm, deviation_deg: epsilon at the stamp (NaN if not computed).
-    index: plan sample at the stamp (None if not computed).
-    nacelle: the true nacelle pose N_true (4x4, frame A) this measurement implies (None if not
-      computed): pass it in `previous` with the next measurements.
-    """
-
-    accepted: bool
-    reason: str
-    correction: np.ndarray | None = None
-    deviation_mm: float = math.nan
-    deviation_deg: float = math.nan
-    index: int | None = None
-    nacelle: np.ndarray | None = None
-
-
-def evaluate(
-    measurement: Measurement,
-    plan: Plan,
-    plan_start: float,
-    now: float,
-    cfg: CellConfig,
-    previous: Sequence[np.ndarray] = (),
-) -> Decision:
-    """Decide on one measurement and compute the bounded correction (see the module docstring).
-
-    plan_start: the time (same clock as the stamps) at which plan sample 0 was commanded.
-    now: the current time on that clock.
-    previous: N_true implied by the measurements before this one (their Decision.nacelle), newest
-      last; the newest correction.agree_count - 1 of them are checked.
-    """
+def refusal(m: Measurement, now: float, cfg: CellConfig) -> str | None:
+    """Why a measurement cannot be used at all (invalid, stale, from the future), or None."""
     c = cfg.correction
-    m = measurement
     values = (m.stamp, *m.position_mm, m.pitch_deg, m.yaw_deg)
     if not m.valid:
-        return Decision(False, "invalid: the vision flagged the measurement as not valid")
+        return "invalid: the vision flagged the measurement as not valid"
     if not all(math.isfinite(v) for v in values):
-        return Decision(False, "invalid: non-finite value in the measurement")
+        return "invalid: non-finite value in the measurement"
     age = now - m.stamp
     if age > c.max_age_s:
-        return Decision(False, f"stale: stamp is {age:.3f} s old, beyond max_age_s = {c.max_age_s:g} s")
+        return f"stale: stamp is {age:.3f} s old, beyond max_age_s = {c.max_age_s:g} s"
     if -age > c.max_future_s:
-        return Decision(False, f"invalid: stamp is {-age:.3f} s in the future")
-    t_plan = m.stamp - plan_start
-    if t_plan < 0.0:
-        return Decision(False, f"stale: stamp is {-t_plan:.3f} s before the current plan began")
-    index = plan.index_at(t_plan)
-    A_p = pose_transforms(plan.pose_at(t_plan))
-    believed = plan.correction @ nacelle_transform(cfg)
-    B_p = np.linalg.inv(believed) @ A_p
-    d_p, d_m = B_p[:3, 0], m.axis()
-    dev_mm = float(np.linalg.norm(np.asarray(m.position_mm) - B_p[:3, 3]))
-    dev_deg = math.degrees(math.atan2(np.linalg.norm(np.cross(d_p, d_m)), float(d_p @ d_m)))
-    B_m = homogeneous(_swing(d_p, d_m) * Rotation.from_matrix(B_p[:3, :3]), m.position_mm)
-    N_true = A_p @ np.linalg.inv(B_m)
-    seen = {"deviation_mm": dev_mm, "deviation_deg": dev_deg, "index": index, "nacelle": N_true}
-    if index < plan.settled_index:
-        return Decision(
-            False,
-            f"busy: the previous correction blends in until t = {plan.t[plan.settled_index]:.3f} s",
-            **seen,
+        return f"invalid: stamp is {-age:.3f} s in the future"
+    return None
+
+
+def observation(m: Measurement, A_p: np.ndarray, cfg: CellConfig) -> Observation:
+    """The estimator's observation of `m`, given the target pose A_p (4x4, frame A) commanded at its
+    stamp; sigma from the measurement, else the range-dependent default model."""
+    z = np.array([*m.position_mm, m.pitch_deg, m.yaw_deg], dtype=float)
+    sigma = m.sigma if m.sigma is not None else default_sigma(cfg.camera.distance_mm - z[0])
+    return Observation(m.stamp, A_p, z, np.asarray(sigma, dtype=float))
+
+
+def target_correction(E: np.ndarray, cfg: CellConfig) -> np.ndarray:
+    """The total correction C (4x4, frame A) that carries the calibrated nacelle onto the estimated
+    true one A_T_B E: C A_T_B = A_T_B E (it is what plan.correction should become)."""
+    A_T_B = nacelle_transform(cfg)
+    return A_T_B @ E @ np.linalg.inv(A_T_B)
+
+
+def next_correction(C: np.ndarray, plan: Plan, index: int, cfg: CellConfig) -> tuple[np.ndarray | None, str]:
+    """The step nT = C plan.correction^-1 that replan(plan, index, nT) should blend in, bounded by
+    max_step and max_total about the target at `index`; None (with the reason) when it would move
+    the path's end by less than threshold_mm and threshold_deg, or no authority is left."""
+    c = cfg.correction
+    nT = C @ np.linalg.inv(plan.correction)
+    end = pose_transforms(plan.pose[-1])[:3, 3]
+    mm, deg = step_size(nT, end)
+    if mm < c.threshold_mm and deg < c.threshold_deg:
+        return None, (
+            f"below threshold: the path's end would move {mm:.3f} mm < {c.threshold_mm:g} mm "
+            f"and {deg:.4f} deg < {c.threshold_deg:g} deg"
         )
-    if dev_mm > c.max_jump_mm or dev_deg > c.max_jump_deg:
-        return Decision(
-            False,
-            f"implausible: deviation {dev_mm:.3f} mm / {dev_deg:.4f} deg is beyond "
-            f"max_jump_mm = {c.max_jump_mm:g} / max_jump_deg = {c.max_jump_deg:g}",
-            **seen,
-        )
-    centre = A_p[:3, 3]
-    wanted = c.agree_count - 1
-    if len(previous) < wanted:
-        return Decision(
-            False,
-            f"inconsistent: {len(previous)} earlier measurement(s) to agree with, "
-            f"agree_count = {c.agree_count}",
-            **seen,
-        )
-    for k, other in enumerate(reversed(previous[len(previous) - wanted :]), 1):
-        apart_mm, apart_deg = step_size(N_true @ np.linalg.inv(other), centre)
-        if apart_mm > c.agree_mm or apart_deg > c.agree_deg:
-            return Decision(
-                False,
-                f"inconsistent: {apart_mm:.3f} mm / {apart_deg:.4f} deg from the measurement {k} before, "
-                f"beyond agree_mm = {c.agree_mm:g} / agree_deg = {c.agree_deg:g}",
-                **seen,
-            )
-    if dev_mm < c.threshold_mm and dev_deg < c.threshold_deg:
-        return Decision(
-            False,
-            f"below threshold: {dev_mm:.3f} mm < {c.threshold_mm:g} mm "
-            f"and {dev_deg:.4f} deg < {c.threshold_deg:g} deg",
-            **seen,
-        )
-    nT = N_true @ B_p @ np.linalg.inv(A_p)
+    centre = pose_transforms(plan.pose[index])[:3, 3]
     nT, notes = _bounded(nT, centre, plan.correction, c)
     if nT is None:
-        return Decision(False, f"exhausted: {notes}", **seen)
-    return Decision(True, "accepted" + (f", {notes}" if notes else ""), nT, **seen)
+        return None, f"exhausted: {notes}"
+    return nT, "accepted" + (f", {notes}" if notes else "")
 
 
 def step_size(T: np.ndarray, point: np.ndarray) -> tuple[float, float]:

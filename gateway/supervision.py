@@ -10,6 +10,7 @@ Causes (`Fault.kind`):
 - feedback: no TPDO position from a drive for gateway.feedback_loss_cycles cycles (not checked
   on a stepped clock, where the loop waits for the TPDOs).
 - overrun: gateway.overrun_limit consecutive cycles whose work ran past the deadline.
+- stall: a gap between two SYNCs longer than a cycle plus gateway.stall_limit_ms (the loop checks it).
 - limit: a target that is, or within gateway.limit_margin_cycles would be, beyond an axis limit
   (checked by the loop's IK/limit step, reported through the same Fault).
 
@@ -26,7 +27,7 @@ from gateway.config import AXIS_NAMES, CellConfig
 from gateway.master import NMT_STATES, AxisLink
 from gateway.master.master import NMT_OPERATIONAL, STATUSWORD_FAULT
 
-FAULT_KINDS = ("heartbeat", "emcy", "drive_fault", "following_error", "feedback", "overrun", "limit")
+FAULT_KINDS = ("heartbeat", "emcy", "drive_fault", "following_error", "feedback", "overrun", "stall", "limit")
 
 
 @dataclass(frozen=True)

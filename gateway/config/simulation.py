@@ -23,6 +23,6 @@ class DrivesConfig(Section):
 
     eds: str = "drive.eds"
     following_lag_s: PositiveFloat = 0.01
-    sync_loss_periods: Annotated[int, Field(ge=1, le=1000)] = 10
+    sync_loss_periods: Annotated[int, Field(ge=1, le=1000)] = 50
     heartbeat_ms: Annotated[int, Field(ge=0, le=65535)] = 100
     step_tolerance: Annotated[float, Field(ge=1.0, le=100.0, allow_inf_nan=False)] = 1.5

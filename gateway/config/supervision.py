@@ -28,8 +28,11 @@ class GatewayConfig(Section):
     read_us: the loop reads the bus this long before each SYNC (the previous SYNC's TPDOs,
       heartbeats, EMCY, SDO replies), us; 0 = half the cycle. Above spin_us and below the cycle;
       a TPDO that arrives later is read a cycle later.
-    overrun_limit: this many consecutive overrun cycles is a fault.
+    overrun_limit: this many consecutive overrun cycles is a fault (a loop that cannot keep its cycle).
     feedback_loss_cycles: this many cycles without a drive's position TPDO is a fault.
+    stall_limit_ms: a gap between two SYNCs this much longer than the cycle is a fault (a controlled
+      stop); shorter stalls are safe (see gateway.rt.loop) and only recorded. Keep it below the
+      drives' own SYNC-loss window (drives.sync_loss_periods), so the gateway stops first.
     stop_time_s: duration of a controlled stop (pause, fault) along the path, s; 0 = derived from
       each axis's vmax / amax.
     limit_margin_cycles: a target that would cross an axis limit within this many cycles at the
@@ -53,8 +56,11 @@ class GatewayConfig(Section):
     rt_priority: Annotated[int, Field(ge=0, le=99)] = 0
     spin_us: Annotated[float, Field(ge=0, le=5000)] = 200.0
     read_us: Annotated[float, Field(ge=0, le=100000)] = 0.0
-    overrun_limit: Annotated[int, Field(ge=1)] = 5
-    feedback_loss_cycles: Annotated[int, Field(ge=1)] = 10
+    # Sized for a general-purpose PC, whose scheduler stalls a thread for tens of ms now and then
+    # (seen here: up to 33 ms on a 2-core VM); a late cycle is safe, only a long gap stops the cell.
+    overrun_limit: Annotated[int, Field(ge=1)] = 25
+    feedback_loss_cycles: Annotated[int, Field(ge=1)] = 50
+    stall_limit_ms: Annotated[float, Field(gt=0, le=10000)] = 80.0
     stop_time_s: Annotated[float, Field(ge=0, le=30)] = 0.0
     limit_margin_cycles: Annotated[int, Field(ge=0, le=1000)] = 5
     status_hz: Annotated[float, Field(ge=1, le=200)] = 20.0

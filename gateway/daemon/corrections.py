@@ -1,43 +1,305 @@
-"""Vision corrections of the running job: subscribe, validate, decide, replan, hand over at a cycle.
+"""Vision corrections of the running job: fuse every pose into a nacelle estimate, steer the plan onto
+it until the path's end, then align once at rest.
 
-`cell/<id>/vision/pose` samples are decoded as VisionPose (a payload that fails validation is
-counted and logged, never acted on) and kept newest-only. A worker thread (never the cycle) takes
-the newest one while the job's path streams at full rate, asks gateway.correction.evaluate for a
-bounded correction against the planned pose at the image's stamp (and the nacelle poses the job's
-previous measurements implied: a measurement that disagrees is not applied), and, if accepted, has
-gateway.trajectory.replan blend it into the rest of the plan from a sample a little ahead of the
-loop (`lead_s`), which the loop swaps in when it gets there. Counters and the last reason go into
-the gateway's status (`corrections`).
+`Corrector` is the policy, driven by two calls that a caller makes on its own clock: `handle(pose,
+now)` for each vision pose and `tick(now)` a few times a second. The daemon's `CorrectionWorker`
+calls them from one worker thread (never the cycle) on the wall clock, fed by the
+`cell/<id>/vision/pose` subscriber; simulated time calls them from the stepped loop's thread, so a
+seeded run is deterministic.
+
+- Every valid pose becomes an observation of the nacelle (gateway.correction.observation), with
+  the target pose the plan commanded at the image's stamp (found in the job's plans by time, or the
+  pose held at rest), and is fused by the job's gateway.estimator.NacelleEstimator; an outlier is
+  refused by its chi-square test and counted.
+- While the job's path streams at full rate and the estimate is trusted, a correction goes out
+  whenever the estimate would move the path's end by more than the thresholds: replan from a sample
+  `lead_s` ahead of the loop; a newer correction supersedes one still waiting or blending in.
+- After the path (correction.final_align): dwell, let the poses at rest refine the estimate, move
+  to the corrected goal with a small jerk-limited move, repeat until within final_mm / final_deg
+  or final_max_moves moves. Its outcome is in the status (`corrections.final`) and the run record.
+
+Counters, the estimate and the last reason go into the gateway's status (`corrections`); every
+pose, its decision and every estimate are events of the run record.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
-from collections import deque
+from collections import Counter
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from gateway.correction import (
+    Measurement,
+    next_correction,
+    observation,
+    refusal,
+    target_correction,
+)
+from gateway.estimator import NacelleEstimator
 from gateway.messaging import KeySpace, MessageError, decode
+from gateway.states import LoopState as S
+from gateway.trajectory import TrajectoryError, plan_move, replan
+from gateway.trajectory.path import nacelle_transform, pose_transforms
 
 log = logging.getLogger(__name__)
 
 
+def _pose5(T: np.ndarray) -> list[float]:
+    """[x, y, z mm, pitch, yaw deg] of a target frame (4x4) for the platform's IK."""
+    d = T[:3, 0]
+    return [
+        *T[:3, 3],
+        math.degrees(-math.asin(max(-1.0, min(1.0, d[2])))),
+        math.degrees(math.atan2(d[1], d[0])),
+    ]
+
+
+class Corrector:
+    """See the module docstring. `gateway` is the daemon's Gateway (its loop, platform and move())."""
+
+    def __init__(self, gateway, lead_s: float = 0.06):
+        self.gw = gateway
+        self.loop = gateway.loop
+        self.cfg = gateway.cfg
+        self.lead_s = lead_s
+        self.A_T_B = nacelle_transform(self.cfg)
+        self.counts: Counter = Counter()
+        self.last_reason: str | None = None
+        self.estimator: NacelleEstimator | None = None
+        self.final: dict | None = None
+        self._lock = threading.Lock()
+        self._job_id: int | None = None
+        self._plans: list[tuple[object, float]] = []
+        """(plan, time its sample 0 was commanded) of the job, oldest first."""
+        self._rest: tuple[np.ndarray, float] | None = None
+        """(commanded target pose at rest, since when) while the loop holds."""
+        self._path_plan = None
+        """The newest plan of the job's path (its last phase), with the corrections it carries."""
+        self._final_since = 0.0
+
+    # -- entry points -----------------------------------------------------------------------------
+    def handle(self, message: dict, now: float) -> None:
+        """One vision pose (a decoded `cell/<id>/vision/pose` payload as a dict) at time `now`."""
+        with self._lock:
+            self._track(now)
+            try:
+                m = Measurement.from_message(message)
+            except ValueError as exc:
+                return self._count("invalid", str(exc))
+            why = refusal(m, now, self.cfg)
+            if why is not None:
+                return self._count("invalid" if why.startswith("invalid") else "rejected", why)
+            if self.estimator is None:
+                return self._count("skipped", "no job")
+            A_p, C = self._commanded_at(m.stamp)
+            if A_p is None:
+                return self._count("skipped", "no commanded pose known at the image's stamp")
+            why = self._implausible(m, A_p, C)
+            if why is not None:
+                return self._count("rejected", why)
+            obs = observation(m, A_p, self.cfg)
+            why = self.estimator.add(obs)
+            self.loop.event(
+                "vision_pose", stamp=m.stamp, z=obs.z.tolist(), sigma=obs.sigma.tolist(), refused=why
+            )
+            if why is not None:
+                return self._count("rejected", why)
+            self.counts["fused"] += 1
+            est = self.estimator
+            self.loop.event(
+                "estimate",
+                stamp=m.stamp,
+                x=est.x.tolist(),
+                sigma=est.sigma.tolist(),
+                poses=len(est.observations),
+            )
+            self._steer(now)
+
+    def tick(self, now: float) -> None:
+        """Job tracking and the final alignment's steps (call a few times a second, or every cycle)."""
+        with self._lock:
+            self._track(now)
+            self._final_step(now)
+
+    def status(self) -> dict:
+        with self._lock:
+            out = {k: self.counts.get(k, 0) for k in ("applied", "rejected", "invalid", "skipped", "fused")}
+            out["last_reason"] = self.last_reason
+            est = self.estimator
+            if est is not None:
+                out["estimate"] = {
+                    "x": [float(v) for v in est.x],
+                    "sigma": [float(v) for v in est.sigma],
+                    "poses": len(est.observations),
+                    "trusted": est.trusted,
+                }
+            out["final"] = dict(self.final) if self.final else None
+            return out
+
+    # -- bookkeeping ------------------------------------------------------------------------------
+    def _count(self, kind: str, reason: str) -> None:
+        self.counts[kind] += 1
+        self.counts[f"{kind}: {reason.split(':')[0]}"] += 0  # the reason kinds seen, for the bench
+        self.last_reason = reason
+        if kind == "invalid":
+            log.warning("vision pose refused", extra={"fields": {"reason": reason}})
+
+    def _track(self, now: float) -> None:
+        """Follow the loop: a new job resets the estimate; note each plan's start and rest phases."""
+        snap = self.loop.snapshot_now
+        job = snap.job
+        if job is not None and job.id != self._job_id:
+            self._job_id = job.id
+            self.estimator = NacelleEstimator.for_config(self.A_T_B, self.cfg.correction)
+            self._plans, self._rest, self.final, self._path_plan = [], None, None, None
+        pb = snap.playback
+        if pb is not None:
+            self._rest = None
+            if not self._plans or self._plans[-1][0] is not pb.plan:
+                self._plans.append((pb.plan, now - snap.u * pb.plan.dt))
+                del self._plans[:-8]
+                if job is not None and job.phase == len(job.plans) - 1 and snap.state == S.RUNNING:
+                    self._path_plan = pb.plan
+        elif snap.state == S.IDLE and self._rest is None:
+            q = [c / p for c, p in zip(snap.cmd, self.loop.cpu)]
+            self._rest = (pose_transforms(self.gw.platform.forward(np.array(q))), now)
+
+    def _commanded_at(self, stamp: float) -> tuple[np.ndarray | None, np.ndarray]:
+        """(target pose commanded at `stamp` (4x4, A), the correction its plan carried)."""
+        path_C = self._path_plan.correction if self._path_plan is not None else np.eye(4)
+        if self._rest is not None and stamp >= self._rest[1]:
+            return self._rest[0], path_C
+        for plan, start in reversed(self._plans):
+            if stamp >= start:
+                t = min(stamp - start, plan.duration)
+                # moves (the approach, the final alignment's) carry no correction of their own
+                is_move = math.isinf(plan.corridor_limit_mm)
+                return pose_transforms(plan.pose_at(t)), path_C if is_move else plan.correction
+        return None, np.eye(4)
+
+    def _implausible(self, m: Measurement, A_p: np.ndarray, C: np.ndarray) -> str | None:
+        """A pose far from where the plan believed the target (a wrong detection)."""
+        c = self.cfg.correction
+        B_p = np.linalg.inv(C @ self.A_T_B) @ A_p
+        d = m.axis()
+        dev_mm = float(np.linalg.norm(np.asarray(m.position_mm) - B_p[:3, 3]))
+        dev_deg = math.degrees(math.acos(max(-1.0, min(1.0, float(B_p[:3, 0] @ d)))))
+        if dev_mm > c.max_jump_mm or dev_deg > c.max_jump_deg:
+            return (
+                f"implausible: deviation {dev_mm:.3f} mm / {dev_deg:.4f} deg is beyond "
+                f"max_jump_mm = {c.max_jump_mm:g} / max_jump_deg = {c.max_jump_deg:g}"
+            )
+        return None
+
+    # -- steering the running path ----------------------------------------------------------------
+    def _steer(self, now: float) -> None:
+        snap, est = self.loop.snapshot_now, self.estimator
+        job, pb = snap.job, snap.playback
+        streaming = (
+            snap.state == S.RUNNING
+            and job is not None
+            and job.phase == len(job.plans) - 1
+            and pb is not None
+            and not pb.ramping
+            and pb.rate == 1.0
+        )
+        if not est.trusted or not streaming:
+            return
+        plan = pb.plan
+        index = min(int(snap.u + self.lead_s / plan.dt) + 1, len(plan) - 1)
+        nT, why = next_correction(target_correction(est.transform(), self.cfg), plan, index, self.cfg)
+        if nT is None:
+            self.last_reason = why
+            return
+        try:
+            new_plan = replan(plan, index, nT)
+        except TrajectoryError as exc:
+            return self._count("rejected", f"replan: {exc}")
+        T = new_plan.correction
+        rotvec = Rotation.from_matrix(T[:3, :3]).as_rotvec(degrees=True)
+        correction = [float(v) for v in np.concatenate([T[:3, 3], rotvec])]
+        if self.loop.offer_replan(pb, new_plan, index, correction):
+            self.counts["applied"] += 1
+            self.last_reason = why
+            self.loop.event("correction", reason=why, index=index, correction=correction)
+        else:
+            self._count("skipped", "the loop moved past the replanned sample")
+
+    # -- the final alignment at rest -------------------------------------------------------------
+    def _final_step(self, now: float) -> None:
+        c, snap, est = self.cfg.correction, self.loop.snapshot_now, self.estimator
+        if not c.final_align or est is None or not est.trusted or self._path_plan is None:
+            return
+        final = self.final
+        if final is None:
+            job = snap.job
+            if job is None or job.id != self._job_id or job.state != "completed" or self._rest is None:
+                return
+            final = self.final = {"state": "dwell", "moves": 0, "started": now, "seconds": 0.0}
+            self._final_since = now
+        if final["state"] in ("done", "failed"):
+            return
+        final["seconds"] = now - final["started"]
+        if snap.state == S.FAULT:
+            return self._final_end("failed", f"fault: {snap.fault.message if snap.fault else ''}")
+        if final["state"] == "moving":
+            if snap.state == S.IDLE and self._rest is not None:
+                final["state"], self._final_since = "dwell", now
+            return
+        if snap.state != S.IDLE or self._rest is None or now - self._rest[1] < c.final_dwell_s:
+            return
+        goal = self._final_goal()
+        rest = self._rest[0]
+        err_mm = float(np.linalg.norm(goal[:3, 3] - rest[:3, 3]))
+        err_deg = math.degrees(math.acos(max(-1.0, min(1.0, float(goal[:3, 0] @ rest[:3, 0])))))
+        final.update(error_mm=err_mm, error_deg=err_deg)
+        if err_mm <= c.final_mm and err_deg <= c.final_deg:
+            return self._final_end("done", "within final_mm / final_deg")
+        if final["moves"] >= c.final_max_moves:
+            return self._final_end("done", f"final_max_moves = {c.final_max_moves} reached")
+        try:
+            q_now = np.array([a / p for a, p in zip(snap.actual, self.loop.cpu)])
+            self.loop.move(
+                plan_move(self.gw.platform, q_now, _pose5(goal), self.cfg.cycle_s), name="final alignment"
+            )
+        except (ValueError, RuntimeError) as exc:  # a limit, the workspace, a refused move
+            return self._final_end("failed", f"move: {exc}")
+        final["moves"] += 1
+        final["state"] = "moving"
+        self._rest = None
+        self.loop.event("final_alignment", step=final["moves"], error_mm=err_mm, error_deg=err_deg)
+
+    def _final_goal(self) -> np.ndarray:
+        """The path's last target, carried from the path plan's correction onto the estimate."""
+        path = self._path_plan
+        end = pose_transforms(path.pose[-1])
+        C = target_correction(self.estimator.transform(), self.cfg)
+        return C @ np.linalg.inv(path.correction) @ end
+
+    def _final_end(self, state: str, reason: str) -> None:
+        self.final.update(state=state, reason=reason)
+        self.loop.event("final_alignment", **self.final)
+
+
 class CorrectionWorker:
-    def __init__(self, gateway, session, lead_s: float = 0.06):
+    """The daemon's side: vision poses from Zenoh, newest only, into a Corrector on a worker thread."""
+
+    def __init__(self, corrector: Corrector, session, tick_s: float = 0.05):
         from gateway.messaging.vision import VisionPose
 
-        self.gw = gateway
+        self.corrector = corrector
         self.model = VisionPose
-        self.lead_s = lead_s
+        self.tick_s = tick_s
         self._latest = None
-        self._previous: tuple[int, deque] = (-1, deque())
-        """(job id, the nacelle poses N_true the job's last measurements implied, newest last)."""
         self._wake = threading.Condition()
         self._stop = False
-        self._sub = session.declare_subscriber(KeySpace(gateway.cfg.cell_id).vision_pose, self._on_sample)
+        keys = KeySpace(corrector.cfg.cell_id)
+        self._sub = session.declare_subscriber(keys.vision_pose, self._on_sample)
         self._thread = threading.Thread(target=self._run, name="corrections", daemon=True)
         self._thread.start()
 
@@ -45,86 +307,23 @@ class CorrectionWorker:
         try:
             pose = decode(self.model, sample.payload.to_bytes())
         except MessageError as exc:
-            self._count("invalid", str(exc))
+            with self.corrector._lock:
+                self.corrector._count("invalid", str(exc))
             return
         with self._wake:
             self._latest = pose
             self._wake.notify()
 
-    def _count(self, kind: str, reason: str) -> None:
-        c = self.gw.corrections
-        c[kind] = c.get(kind, 0) + 1
-        c["last_reason"] = reason
-        if kind == "invalid":
-            log.warning("vision pose refused", extra={"fields": {"reason": reason}})
-
     def _run(self) -> None:
-        from gateway.correction import Measurement, evaluate
-        from gateway.trajectory import replan
-
-        loop, cfg = self.gw.loop, self.gw.cfg
         while True:
             with self._wake:
-                self._wake.wait_for(lambda: self._latest is not None or self._stop)
+                self._wake.wait_for(lambda: self._latest is not None or self._stop, self.tick_s)
                 if self._stop:
                     return
                 pose, self._latest = self._latest, None
-            with loop.lock:
-                pb, job = loop.playback, loop.job
-                streaming = (
-                    loop.state == "RUNNING"
-                    and job is not None
-                    and job.phase == len(job.plans) - 1
-                    and pb is not None
-                    and not pb.ramping
-                    and pb.rate == 1.0
-                    and loop.pending is None
-                )
-                u = pb.u if pb is not None else 0.0
-            if not streaming:
-                self._count("skipped", "not streaming the job's path at full rate")
-                continue
-            plan, now = pb.plan, time.time()
-            if self._previous[0] != job.id:
-                self._previous = (job.id, deque(maxlen=cfg.correction.agree_count))
-            previous = self._previous[1]
-            try:
-                decision = evaluate(
-                    Measurement.from_message(pose.model_dump()),
-                    plan,
-                    now - u * plan.dt,
-                    now,
-                    cfg,
-                    list(previous),
-                )
-            except ValueError as exc:
-                self._count("rejected", str(exc))
-                continue
-            if decision.nacelle is not None:
-                previous.append(decision.nacelle)
-            if not decision.accepted:
-                self._count("rejected", decision.reason)
-                continue
-            index = int(u + self.lead_s / plan.dt) + 1
-            try:
-                new_plan = replan(plan, min(index, len(plan) - 1), decision.correction)
-            except ValueError as exc:
-                self._count("rejected", f"replan: {exc}")
-                continue
-            T = new_plan.correction
-            rotvec = Rotation.from_matrix(T[:3, :3]).as_rotvec(degrees=True)
-            correction = [float(v) for v in np.concatenate([T[:3, 3], rotvec])]
-            if loop.offer_replan(pb, new_plan, index, correction):
-                self._count("applied", decision.reason)
-                loop.event(
-                    "correction",
-                    reason=decision.reason,
-                    index=index,
-                    deviation_mm=decision.deviation_mm,
-                    deviation_deg=decision.deviation_deg,
-                )
-            else:
-                self._count("rejected", "the loop moved past the replanned sample")
+            if pose is not None:
+                self.corrector.handle(pose.model_dump(), time.time())
+            self.corrector.tick(time.time())
 
     def close(self) -> None:
         with self._wake:

@@ -6,10 +6,12 @@ axis streamed its actual position) and runs the CiA 402 enable sequence, after w
 position; `deactivate()` stops any motion with a controlled stop, disables the drives and stops
 the loop; `close()` releases the bus and closes the record.
 
-Commands (`command(verb, request)`) run one at a time in the caller's thread (the Zenoh queryable);
-each is validated against the state and either changes what the loop streams or raises
-CommandError / ValueError with a one-line reason and changes nothing. Planning (plan_path,
-plan_move, replan) happens here, never in the loop.
+Commands (`command(verb, request)`) run in the caller's thread (the Zenoh queryable): status, pause
+and abort at once, the others one at a time (a second one is refused while one runs; abort cancels
+it). Each is validated against the state and either changes what the loop streams (through the
+loop's command queue, applied at a cycle's start) or raises CommandError / ValueError with a
+one-line reason and changes nothing. Planning (plan_path, plan_move, replan) happens here, never in
+the loop.
 
 `motion` is the MotionInterface the laser alignment (gateway.align) drives: current_pose() and
 move_to(pose, timeout) through the normal real-time path.
@@ -28,15 +30,19 @@ import numpy as np
 
 from gateway.busload import check_bus_load
 from gateway.config import CellConfig
+from gateway.daemon.corrections import Corrector
 from gateway.kinematics import PosePlatform
 from gateway.master import Master, MasterError
 from gateway.master.master import NMT_OPERATIONAL
 from gateway.record import RunRecord
 from gateway.rt.clock import Clock
 from gateway.rt.loop import CommandError, Job, RtLoop
+from gateway.states import LoopState as S
 from gateway.trajectory import plan_move
 
 log = logging.getLogger(__name__)
+_IMMEDIATE = ("status", "pause", "abort")
+"""Verbs that never wait behind another command."""
 
 
 class MotionInterface:
@@ -75,9 +81,14 @@ class Gateway:
         self.loop = RtLoop(cfg, self.master, clock=clock, record=self.record)
         self.motion = MotionInterface(self)
         self._thread: threading.Thread | None = None
-        self._cmd = threading.Lock()
+        self._busy = threading.Lock()
+        self._running: str | None = None
+        """The verb of the long command in progress (start, resume, move, reset, align), or None."""
+        self._cancel = threading.Event()
+        """Set by abort: the long command in progress stops at its next wait."""
         self._job_ids = itertools.count(1)
-        self.corrections = {"applied": 0, "rejected": 0, "invalid": 0, "skipped": 0, "last_reason": None}
+        self.corrector = Corrector(self)
+        """The vision correction policy (fed by the daemon's CorrectionWorker, or by simulated time)."""
         self.session = None
         """The daemon's Zenoh session (set by run_daemon), for commands that need measurements."""
 
@@ -104,15 +115,14 @@ class Gateway:
             self.master.start_kernel_sync(self.cfg.cycle_s)
         self._thread = threading.Thread(target=self.loop.run, kwargs={"realtime": realtime}, name="rt-loop")
         self._thread.start()
-        with self.loop.lock:
-            self.loop._set_state("ENABLING")
+        self.loop.begin_enabling()
         self.master.enable()
         self._wait(
-            lambda: self.loop.state in ("IDLE", "FAULT"),
+            lambda: self.loop.state in (S.IDLE, S.FAULT),
             5 * self.cfg.gateway.enable_timeout_s,
             "the axes to hold position after enabling",
         )
-        if self.loop.state == "FAULT":
+        if self.loop.state == S.FAULT:
             raise MasterError(f"enable: {self.loop.fault.message}")
 
     @property
@@ -125,12 +135,12 @@ class Gateway:
         loop = self.loop
         if self._thread is None:
             return
-        if loop.state in ("RUNNING", "MOVING", "PAUSING"):
+        self._cancel.set()
+        if loop.state in (S.RUNNING, S.MOVING, S.PAUSING):
             loop.abort()
         try:
             self._wait(lambda: loop.playback is None or loop.playback.stopped, 30.0, "the controlled stop")
-            with loop.lock:
-                loop._set_state("DISABLING", reason="deactivate")  # drives leaving ENABLED is no fault now
+            loop.begin_disabling("deactivate")
             self.master.disable()
         except (MasterError, TimeoutError) as exc:
             log.error("deactivate", extra={"fields": {"error": str(exc)}})
@@ -142,19 +152,36 @@ class Gateway:
 
     def close(self) -> None:
         self.deactivate()
+        self.loop.close()
         self.master.close()
         if self.record is not None:
             self.record.close()
 
     # -- commands --------------------------------------------------------------------------------
     def command(self, verb: str, request) -> dict:
-        """Run one validated command; returns its result object."""
+        """Run one validated command; returns its result object.
+
+        status, pause and abort are answered at once, whatever else runs: abort also cancels an
+        align or a reset in progress. The other verbs run one at a time; a second one while one
+        runs is refused at once (never queued behind it).
+        """
         handler = getattr(self, f"_cmd_{verb}", None)
         if handler is None:
             raise CommandError(f"unknown command {verb!r}")
-        with self._cmd:
+        if verb in _IMMEDIATE:
             result = handler(request)
-        self.loop.event("command", verb=verb, result=result)
+        else:
+            if not self._busy.acquire(blocking=False):
+                raise CommandError(f"busy: {self._running} in progress (abort cancels it)")
+            try:
+                self._running = verb
+                self._cancel.clear()
+                result = handler(request)
+            finally:
+                self._running = None
+                self._busy.release()
+        if verb != "status":
+            self.loop.event("command", verb=verb, result=result)
         return result
 
     def _cmd_status(self, request) -> dict:
@@ -163,7 +190,7 @@ class Gateway:
     def _cmd_start(self, request) -> dict:
         from gateway.trajectory import plan_path, read_path
 
-        self.loop._require("start a job", "IDLE")
+        self.loop.require("start a job", S.IDLE)
         path_B = read_path(request.path) if request.path else None
         plan = plan_path(self.cfg, path_B=path_B)
         plans = [plan]
@@ -189,8 +216,11 @@ class Gateway:
         return {"state": self.loop.state}
 
     def _cmd_abort(self, request) -> dict:
-        self.loop.abort()
-        return {"state": self.loop.state}
+        running = self._running
+        self._cancel.set()
+        if running is None or self.loop.state in (S.RUNNING, S.MOVING, S.PAUSING, S.PAUSED):
+            self.loop.abort()
+        return {"state": self.loop.state, "cancelled": running}
 
     def _cmd_move(self, request) -> dict:
         plan = self.move(request.pose)
@@ -200,13 +230,14 @@ class Gateway:
         return self.reset()
 
     def _cmd_align(self, request) -> dict:
-        """Laser alignment (gateway.align) through this gateway's MotionInterface."""
+        """Laser alignment (gateway.align, settings laser.align) through this gateway's MotionInterface."""
         from gateway.align import ToolFrame, ZenohNormals, align
         from gateway.messaging import KeySpace
 
-        self.loop._require("align", "IDLE")
+        self.loop.require("align", S.IDLE)
         if self.session is None:
             raise CommandError("align needs the daemon's Zenoh session (laser normals)")
+        settings = self.cfg.laser.align
         normals = ZenohNormals(self.session, KeySpace(self.cfg.cell_id))
         try:
             result = align(
@@ -214,16 +245,21 @@ class Gateway:
                 normals,
                 self.platform,
                 ToolFrame.from_config(self.cfg.laser),
-                timeout_s=request.timeout_s or 10.0,
+                tolerance_deg=settings.tolerance_deg,
+                max_steps=settings.max_steps,
+                max_step_deg=settings.max_step_deg,
+                timeout_s=request.timeout_s or settings.timeout_s,
+                cancelled=self._cancel.is_set,
             )
         finally:
             normals.close()
+        self.loop.event("align", **result.to_json())
         return result.to_json()
 
     # -- command bodies ----------------------------------------------------------------------
     def move(self, pose):
         """Plan and start a point-to-point move to a target pose in A (IDLE only)."""
-        self.loop._require("move", "IDLE")
+        self.loop.require("move", S.IDLE)
         pose = np.asarray(pose, dtype=float)
         self.platform.inverse(pose)  # workspace and limits: a clear error naming the axis
         plan = self._plan_move(np.array(self.loop.current_q()), pose)
@@ -236,7 +272,7 @@ class Gateway:
     def reset(self) -> dict:
         """Clear a fault: recover lost nodes (boot, configure, start), fault-reset and enable the drives."""
         loop, master = self.loop, self.master
-        loop._require("reset", "FAULT")
+        loop.require("reset", S.FAULT)
         self._wait(lambda: loop.playback is None or loop.playback.stopped, 30.0, "the stop ramp")
         now = time.monotonic_ns()
         timeout = int(self.cfg.gateway.heartbeat_timeout_ms * 1e6)
@@ -285,19 +321,23 @@ class Gateway:
     # -- status ------------------------------------------------------------------------------
     def status(self) -> dict:
         snap = self.loop.snapshot()
-        snap["corrections"] = dict(self.corrections)
+        snap["corrections"] = self.corrector.status()
         snap["cell_id"] = self.cfg.cell_id
         return snap
 
     def wait_idle(self, timeout: float) -> None:
         """Wait until the current move or job has ended (IDLE); CommandError on FAULT."""
-        self._wait(lambda: self.loop.state in ("IDLE", "FAULT"), timeout, "the motion to end")
-        if self.loop.state == "FAULT":
+        self._wait(lambda: self.loop.state in (S.IDLE, S.FAULT), timeout, "the motion to end")
+        if self.loop.state == S.FAULT:
             raise CommandError(f"motion stopped by a fault: {self.loop.fault.message}")
 
     def _wait(self, predicate, timeout: float, what: str) -> None:
+        """Wait for `predicate`; TimeoutError after `timeout`, CommandError once abort cancelled the
+        command in progress."""
         deadline = time.monotonic() + timeout
         while not predicate():
+            if self._running is not None and self._cancel.is_set():
+                raise CommandError(f"{self._running} cancelled by abort while waiting for {what}")
             if time.monotonic() > deadline:
                 raise TimeoutError(f"timed out after {timeout:g} s waiting for {what}")
             time.sleep(0.002)

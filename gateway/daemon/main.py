@@ -93,7 +93,7 @@ def run_daemon(cfg: CellConfig, stop: threading.Event | None = None, sim_drives:
         gateway.configure()
         gateway.activate()
         service = ZenohService(gateway, session)
-        corrections = CorrectionWorker(gateway, session)
+        corrections = CorrectionWorker(gateway.corrector, session)
         if cfg.gateway.rt_priority > 0:
             # A helper thread preempted while it holds the GIL stalls the loop (priority inversion
             # through the GIL): Zenoh's threads, the workers and the simulated drives' threads run

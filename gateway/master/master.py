@@ -133,6 +133,8 @@ class Master:
         self._sync_task = None
         self.kernel_sync = False
         self.last_sync_ns = 0
+        self.last_sync_stamp = 0.0
+        """Receive timestamp (wall clock, from the kernel) of the newest kernel-timed SYNC read back."""
 
     # -- lifecycle ---------------------------------------------------------------------------
     def open(self) -> Master:
@@ -295,6 +297,7 @@ class Master:
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         self.last_sync_ns = time.monotonic_ns()
+        self.last_sync_stamp = timestamp
         self.sync_count += 1
 
     def wait_sync(self, after: int, timeout_s: float) -> bool:

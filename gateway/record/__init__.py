@@ -14,7 +14,8 @@ Cycle row fields (axis arrays in the order X, Y, B1, B2, C):
   sample, -1 without a job), pose (planned target pose in A: x, y, z mm, pitch, yaw deg),
   correction (active correction: dx, dy, dz mm, rx, ry, rz rotation vector deg), cmd (commanded
   counts), actual (actual counts from the TPDOs), ferr (following error, axis units),
-  jitter_us (SYNC deviation from its ideal time), busy_us (the cycle's work time).
+  jitter_us (SYNC deviation from its ideal time), busy_us (the cycle's work time), held (1: the
+  plan did not advance this cycle because the previous cycle's RPDOs may have missed their SYNC).
 
 The loop writes rows into a preallocated ring (no allocation, no I/O in the cycle); a writer thread
 appends the new rows and the queued events and flushes every gateway.record_flush_s, so a crash
@@ -32,20 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from gateway.config import AXIS_NAMES, CellConfig
+from gateway.states import STATES
 
-FORMAT_VERSION = 1
-STATES = (
-    "DISABLED",
-    "ENABLING",
-    "IDLE",
-    "RUNNING",
-    "MOVING",
-    "PAUSING",
-    "PAUSED",
-    "STOPPING",
-    "FAULT",
-    "DISABLING",
-)
+FORMAT_VERSION = 2
 
 CYCLE_DTYPE = np.dtype(
     [
@@ -60,6 +50,7 @@ CYCLE_DTYPE = np.dtype(
         ("ferr", "<f8", (5,)),
         ("jitter_us", "<f4"),
         ("busy_us", "<f4"),
+        ("held", "u1"),
     ]
 )
 

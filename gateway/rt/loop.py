@@ -1,30 +1,40 @@
 """The real-time loop: one CSP cycle, top to bottom, every cycle_ms.
 
-    next planned sample -> correction -> limit check -> RPDOs -> read -> (deadline) SYNC -> feedback
-    -> supervision
+    commands -> next planned sample -> correction swap -> limit check -> RPDOs -> read -> SYNC
+    -> feedback -> supervision -> snapshot
 
+- commands: start, move, pause, resume, abort, fault reset and replans are queued by other threads
+  (`submit`) and applied here at the cycle's start, so the cycle shares no lock with them; a caller
+  waits for its command's result. Planning never happens in the cycle.
 - next planned sample: the playing plan's next sample (job or move) at the playback rate, or the
   held position; an axis whose drive is not enabled is streamed its own actual position, so it
   enables without a jump and a faulted drive is never pulled.
-- correction: vision corrections are folded into the plan by `gateway.trajectory.replan` in a worker
-  thread; the new plan is swapped in here, at a cycle boundary, and the active correction transform
-  is recorded with every cycle.
+- correction: `gateway.trajectory.replan` output (made by the correction worker) is swapped in at a
+  cycle boundary, at the sample it was made from; the active correction is recorded every cycle.
 - limit check: every axis value is finite and within [min, max], and the plan's sample
-  gateway.limit_margin_cycles ahead is too (a limit about to be crossed); a bad target never
-  reaches a drive.
-- RPDOs are written right after the previous SYNC, a whole cycle ahead of their own.
-- read: gateway.read_us (default half a cycle) before the SYNC the loop thread dispatches what the
-  bus received (the previous SYNC's TPDOs, heartbeats, EMCY, SDO replies): while the loop runs no
-  receive thread competes with it for the GIL (Master.take_reception).
-- the SYNC is sent at the absolute deadline (time.monotonic_ns; sleep to spin_us before it, then
-  spin).
-- feedback: positions and statuswords as read; following error against the target that was
-  applied at the SYNC each TPDO answers.
-- supervision: see gateway.supervision; a fault starts a controlled stop of all axes along the
-  path (a playback-rate ramp), state FAULT with the cause, the job paused at a recorded index.
+  gateway.limit_margin_cycles ahead is too; a bad target never reaches a drive.
+- RPDOs, then read (gateway.read_us before the SYNC the loop thread dispatches what the bus
+  received: while the loop runs no receive thread competes with it, Master.take_reception), then
+  the SYNC: sent here at the absolute deadline, or, with the kernel-timed SYNC, read back.
+- feedback: positions and statuswords; following error against the target applied at the SYNC each
+  TPDO answers. supervision: gateway.supervision; a fault ramps every axis to a stop along the path
+  together (the coupled sliders B1 and B2 never diverge from the plan), state FAULT with the cause.
+- snapshot: an immutable `Snapshot` of the cycle's outcome, which status readers take without a lock.
 
-Commands (start, pause, resume, abort, move) come from other threads and take the loop's lock
-briefly; planning never happens under it. Nothing in the cycle does SDO, I/O or large allocation.
+Late and lost cycles are safe by design. A drive latches, at each SYNC, the last target it
+received before it. When the loop sends the SYNC itself, the RPDOs always precede it, whatever the
+delay. With the kernel-timed SYNC (socketcan BCM) a late cycle can straddle a SYNC: some drives
+latch the new target, the others keep the old one, and next cycle's target would then be two plan
+steps from what they hold. So the plan advances only after a cycle whose RPDOs were all written
+before a SYNC that went out after them (the SYNC's kernel receive timestamp is later than the wall
+time the last RPDO send returned); otherwise the next cycle sends the same targets again (`held`
+in the record). No drive ever sees a step beyond the plan's own step. The plan then runs one cycle
+behind the wall clock per held cycle, which the record shows; a stall longer than
+gateway.stall_limit_ms ends in the gateway's controlled stop.
+
+Events (state changes, faults, job progress) leave the cycle through a queue to a writer thread:
+no I/O in the cycle. `update()` is one deterministic cycle on whatever clock is passed in: the same
+code runs on the wall clock in the daemon and on a `SteppedClock` in tests and simulated time.
 """
 
 from __future__ import annotations
@@ -34,13 +44,15 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from gateway.config import AXIS_NAMES, CellConfig
 from gateway.kinematics import PosePlatform
-from gateway.master import Master
-from gateway.record import STATES, RunRecord
+from gateway.master import Master, drive_state
+from gateway.record import RunRecord
+from gateway.states import STATES, LoopState
 from gateway.supervision import Fault, Supervisor
 from gateway.trajectory import plan_joint_move
 
@@ -49,10 +61,12 @@ from .motion import Playback, stop_cycles
 from .stats import CycleStats
 
 log = logging.getLogger(__name__)
+S = LoopState
 _STATE_INDEX = {s: i for i, s in enumerate(STATES)}
 _HIST = 8
 _SETTLE_S = 5.0
 _STATUS_WINDOW = 2048
+_COMMAND_TIMEOUT_S = 5.0
 
 
 class CommandError(ValueError):
@@ -91,6 +105,50 @@ class Job:
         return out
 
 
+@dataclass(frozen=True)
+class Snapshot:
+    """One cycle's outcome, published by the loop for readers in other threads (never mutated)."""
+
+    cycle: int
+    t_s: float
+    """Loop clock at the cycle's SYNC deadline, s since the loop started."""
+    state: LoopState
+    fault: Fault | None
+    cmd: tuple[int, ...]
+    actual: tuple[int, ...]
+    ferr: tuple[float, ...]
+    statusword: tuple[int, ...]
+    nmt: tuple[int, ...]
+    enabled: tuple[bool, ...]
+    pose: tuple[float, ...]
+    correction: tuple[float, ...]
+    job: Job | None
+    playback: Playback | None
+    u: float
+    pending: bool
+    """A replanned plan waits to be swapped in."""
+    held: bool
+
+
+class _Command:
+    """A queued command: run by the loop at a cycle's start; the caller waits for its outcome."""
+
+    __slots__ = ("done", "error", "fn", "result")
+
+    def __init__(self, fn: Callable[[], object]):
+        self.fn = fn
+        self.done = threading.Event()
+        self.result = None
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            self.result = self.fn()
+        except BaseException as exc:  # handed to the waiting caller, never raised in the cycle
+            self.error = exc
+        self.done.set()
+
+
 class RtLoop:
     """The gateway's cyclic CSP streaming for all axes (see the module docstring)."""
 
@@ -110,6 +168,7 @@ class RtLoop:
         self.on_event = on_event
         self.period_ns = round(cfg.cycle_ms * 1e6)
         self.read_ns = round(cfg.read_us * 1e3)
+        self.stall_ns = round(cfg.gateway.stall_limit_ms * 1e6)
         self.cycle_s = cfg.cycle_s
         axes = [cfg.axes[n] for n in AXIS_NAMES]
         self.cpu = [a.counts_per_unit for a in axes]
@@ -120,8 +179,9 @@ class RtLoop:
         self.supervisor = Supervisor(cfg)
         self.stats = CycleStats()
         self.feedback_wait_s = feedback_wait_s
-        self.lock = threading.RLock()
-        self.state = "DISABLED"
+        self.platform = PosePlatform.from_config(cfg)
+        # -- state owned by the loop thread (other threads read `snapshot`) -----------------------
+        self.state = S.DISABLED
         self.fault: Fault | None = None
         self.job: Job | None = None
         self.playback: Playback | None = None
@@ -131,33 +191,64 @@ class RtLoop:
         self.enabled = [False] * 5
         self.override: list[float | None] = [None] * 5
         """Per-axis hold while a playback is paused: an axis re-enabled after a fault stays put."""
-        self._rejoin_to: Playback | None = None
-        self.platform = PosePlatform.from_config(cfg)
+        self.rejoin_to: Playback | None = None
         self.actual_q = [0.0] * 5
         self.ferr = [0.0] * 5
         self.cmd = [0] * 5
         self.pose = [math.nan] * 5
         self.correction = [0.0] * 6
-        self._hist = [[0] * 5 for _ in range(_HIST)]
         self.cycle = 0
         self.t0_ns: int | None = None
         self.scheduling = ""
+        self.held = False
+        """The previous cycle's RPDOs may have missed their SYNC: this cycle repeats its targets."""
+        self._hist = [[0] * 5 for _ in range(_HIST)]
+        self._commands: deque[_Command] = deque()
+        self._thread_id: int | None = None
         self._stop = threading.Event()
         self._last_sync_ns: int | None = None
-        self._sync_lost = False
         self._settle_cycles = 0
         self._stop_recorded = False
+        self.snapshot_now: Snapshot = self._snapshot(0, False)
+        self._events: deque[tuple] = deque()
+        self._events_wake = threading.Event()
+        self._events_stop = False
+        self._writer = threading.Thread(target=self._write_events, name="loop-events", daemon=True)
+        self._writer.start()
 
-    # -- events --------------------------------------------------------------------------------
+    # -- events: queued in the cycle, written by a thread -----------------------------------------
     def event(self, kind: str, **fields) -> None:
-        """An event: to the run record, the log and the daemon's listener (never from hot code)."""
-        if self.record is not None:
-            self.record.event(kind, **fields)
-        log.info(kind, extra={"fields": fields})
-        if self.on_event is not None:
-            self.on_event(kind, **fields)
+        """An event for the run record, the log and the listener; any thread, no I/O here."""
+        self._events.append((kind, time.monotonic(), time.time(), fields))
+        if kind in ("state", "fault"):
+            self._events_wake.set()
 
-    def _set_state(self, state: str, **why) -> None:
+    def _write_events(self) -> None:
+        while True:
+            self._events_wake.wait(0.05)
+            self._events_wake.clear()
+            self.flush_events()
+            if self._events_stop:
+                return
+
+    def flush_events(self) -> None:
+        """Write out the queued events (the writer thread does it every 50 ms)."""
+        while self._events:
+            kind, t, wall, fields = self._events.popleft()
+            if self.record is not None:
+                self.record.event(kind, t=t, wall=wall, **fields)
+            log.info(kind, extra={"fields": fields})
+            if self.on_event is not None:
+                self.on_event(kind, **fields)
+
+    def close(self) -> None:
+        """Stop the event writer after writing what is queued."""
+        self._events_stop = True
+        self._events_wake.set()
+        self._writer.join(timeout=2.0)
+        self.flush_events()
+
+    def _set_state(self, state: LoopState, **why) -> None:
         if state != self.state:
             old, self.state = self.state, state
             self.event("state", old=old, new=state, **why)
@@ -173,6 +264,7 @@ class RtLoop:
         gc_was = gc.isenabled()
         gc.disable()
         self.master.take_reception()
+        self._thread_id = threading.get_ident()
         try:
             clock = self.clock
             deadline = clock.now_ns() + self.period_ns
@@ -180,9 +272,11 @@ class RtLoop:
                 self.t0_ns = deadline
             n = 0
             while not self._stop.is_set() and (cycles is None or n < cycles):
-                deadline = self.run_cycle(deadline)
+                deadline = self.update(deadline)
                 n += 1
         finally:
+            self._thread_id = None
+            self._drain_commands()  # a command queued as the loop stopped still gets its answer
             self.master.give_reception()
             if gc_was:
                 gc.enable()
@@ -191,32 +285,56 @@ class RtLoop:
     def stop(self) -> None:
         self._stop.set()
 
-    def run_cycle(self, deadline: int) -> int:
+    @property
+    def running(self) -> bool:
+        return self._thread_id is not None
+
+    def submit(self, fn: Callable[[], object], timeout_s: float = _COMMAND_TIMEOUT_S):
+        """Run `fn` in the loop thread at the next cycle's start and return its result (or raise its
+        error). Without a running loop, or from the loop thread itself, `fn` runs at once."""
+        if self._thread_id is None or self._thread_id == threading.get_ident():
+            return fn()
+        command = _Command(fn)
+        self._commands.append(command)
+        if not command.done.wait(timeout_s):
+            raise TimeoutError(f"the real-time loop did not take the command within {timeout_s:g} s")
+        if command.error is not None:
+            raise command.error
+        return command.result
+
+    def _drain_commands(self) -> None:
+        commands = self._commands
+        while commands:
+            commands.popleft().run()
+
+    def update(self, deadline: int) -> int:
         """One cycle whose SYNC is due at `deadline` (ns); returns the next cycle's deadline."""
         clock, master = self.clock, self.master
         start = clock.now_ns()
         links = master.links
-        with self.lock:
-            # 1. next planned sample (job, move or hold) ----------------------------------------
-            dropped = None
-            for i, link in enumerate(links):
-                on = link.state == "OPERATION ENABLED"
-                if (
-                    self.enabled[i]
-                    and not on
-                    and self.state not in ("DISABLED", "ENABLING", "FAULT", "DISABLING")
-                ):
-                    dropped = Fault(
-                        "drive_fault", link.axis, f"{link.label} left OPERATION ENABLED (now {link.state})"
-                    )
-                if on and not self.enabled[i]:  # enable without a jump: hold where it is
-                    if self.playback is None:
-                        self.hold_q[i] = link.actual / self.cpu[i]
-                    else:
-                        self.override[i] = link.actual / self.cpu[i]
-                self.enabled[i] = on
-            if self.state in ("DISABLED", "ENABLING") and all(self.enabled):
-                self._set_state("IDLE")
+        self._drain_commands()
+        # 1. next planned sample (job, move or hold) ------------------------------------------------
+        dropped = None
+        for i, link in enumerate(links):
+            on = link.state == "OPERATION ENABLED"
+            if (
+                self.enabled[i]
+                and not on
+                and self.state not in (S.DISABLED, S.ENABLING, S.FAULT, S.DISABLING)
+            ):
+                dropped = Fault(
+                    "drive_fault", link.axis, f"{link.label} left OPERATION ENABLED (now {link.state})"
+                )
+            if on and not self.enabled[i]:  # enable without a jump: hold where it is
+                if self.playback is None:
+                    self.hold_q[i] = link.actual / self.cpu[i]
+                else:
+                    self.override[i] = link.actual / self.cpu[i]
+            self.enabled[i] = on
+        if self.state in (S.DISABLED, S.ENABLING) and all(self.enabled):
+            self._set_state(S.IDLE)
+        held = self.held
+        if not held:
             pending = self.pending  # 2. correction: the replanned rest of the plan, at a cycle boundary
             if pending is not None and self._take_replan(*pending):
                 self.pending = None
@@ -226,34 +344,38 @@ class RtLoop:
                 ahead = pb.sample(pb.u + self.cfg.gateway.limit_margin_cycles * pb.step * pb.rate)[0]
             else:
                 q = ahead = self.hold_q
-            # 3. limit check: finite and inside every axis's travel, now and a few cycles ahead --
+            # 3. limit check: finite and inside every axis's travel, now and a few cycles ahead ----
             bad = self._limit_problem(q, ahead)
             cmd = self.cmd
             for i in range(5):
                 if not self.enabled[i]:
                     cmd[i] = links[i].actual
                 elif bad is None:
-                    held = self.override[i]
-                    cmd[i] = round((q[i] if held is None else held) * self.cpu[i])
+                    held_axis = self.override[i]
+                    cmd[i] = round((q[i] if held_axis is None else held_axis) * self.cpu[i])
                 # else: keep the last good target on this axis; the fault below stops the rest
             self._advance_job()
+        else:  # the same targets again (see the module docstring); a disabled axis follows itself
+            bad = None
+            cmd = self.cmd
+            for i in range(5):
+                if not self.enabled[i]:
+                    cmd[i] = links[i].actual
         # 4. RPDOs, before the SYNC ----------------------------------------------------------------
         synced = master.sync_count
-        self._hist[(master.sync_count + 1) % _HIST] = list(cmd)
-        if not self._sync_lost:  # after a lost kernel SYNC: no second target before the next SYNC
-            master.write_targets(cmd)
+        self._hist[(synced + 1) % _HIST] = list(cmd)
+        master.write_targets(cmd)
         written = clock.now_ns()
-        # late: a kernel SYNC already passed, or the loop's own deadline did
-        late = master.sync_count != synced if master.kernel_sync else written > deadline
+        written_wall = time.time()
         # 5. read, 6. SYNC ------------------------------------------------------------------------
         clock.nap_until(deadline - self.read_ns)
         read_start = clock.now_ns()
         master.read()  # the previous SYNC's TPDOs, counted to it: the next SYNC is not sent yet
         reading = clock.now_ns() - read_start
+        stall = None
         if master.kernel_sync:
             # from the kernel (socketcan BCM): the cycle follows the SYNC it reads back
-            self._sync_lost = not master.wait_sync(synced, 4 * self.period_ns / 1e9)
-            if self._sync_lost:
+            if not master.wait_sync(synced, 4 * self.period_ns / 1e9):
                 self.stats.missed += 1
             sent = master.last_sync_ns
             deadline = (self._last_sync_ns or sent - self.period_ns) + self.period_ns
@@ -261,11 +383,20 @@ class RtLoop:
             gap = master.sync_count - synced - 1
             if gap > 0:
                 self.stats.missed += gap
-        else:  # produced here at the deadline
+                if gap * self.period_ns > self.stall_ns:
+                    stall = gap * self.period_ns
+            # latched only if the newest SYNC went out after the last RPDO was handed to the bus
+            late = not master.last_sync_stamp > written_wall
+            self.held = late
+        else:  # produced here at the deadline, always after this cycle's RPDOs: nothing to hold
+            late = written > deadline
             clock.sleep_until(deadline)
             sent = clock.now_ns()  # the frame is handed to the bus now
             master.sync()
             clock.release()
+            if self._last_sync_ns is not None and sent - self._last_sync_ns - self.period_ns > self.stall_ns:
+                stall = sent - self._last_sync_ns - self.period_ns
+            self._last_sync_ns = sent
         # 7. feedback --------------------------------------------------------------------------
         if clock.stepped:
             master.wait_feedback(self.feedback_wait_s)
@@ -276,9 +407,15 @@ class RtLoop:
             self.ferr[i] = (applied - link.actual) / self.cpu[i]
         # 8. supervision ---------------------------------------------------------------------------
         stats = self.stats
+        if stall is not None:
+            limit = self.cfg.gateway.stall_limit_ms
+            stall = Fault(
+                "stall", None, f"the loop stalled for {stall / 1e6:.1f} ms (stall_limit_ms {limit:g})"
+            )
         fault = (
             bad
             or dropped
+            or stall
             or self.supervisor.check(
                 links,
                 self.enabled,
@@ -297,6 +434,8 @@ class RtLoop:
             end = min(end, nxt)  # the kernel keeps time: lateness shows as `late`, not as an overrun
         if late:
             stats.late += 1
+        if held:
+            stats.held += 1
         if end > nxt:
             stats.overruns += 1
             stats.consecutive_overruns += 1
@@ -308,13 +447,37 @@ class RtLoop:
             stats.consecutive_overruns = 0
         busy = written - start + reading + end - sent
         stats.record(sent - deadline, busy)
-        self._record(deadline, sent - deadline, busy)
+        self._record(deadline, sent - deadline, busy, held)
         self.cycle += 1
+        self.snapshot_now = self._snapshot(deadline, held)
         return nxt
+
+    def _snapshot(self, deadline: int, held: bool) -> Snapshot:
+        links = self.master.links
+        pb = self.playback
+        return Snapshot(
+            cycle=self.cycle,
+            t_s=(deadline - (self.t0_ns or deadline)) / 1e9,
+            state=self.state,
+            fault=self.fault,
+            cmd=tuple(self.cmd),
+            actual=tuple(link.actual for link in links),
+            ferr=tuple(self.ferr),
+            statusword=tuple(link.statusword for link in links),
+            nmt=tuple(link.nmt_state for link in links),
+            enabled=tuple(self.enabled),
+            pose=tuple(self.pose),
+            correction=tuple(self.correction),
+            job=self.job,
+            playback=pb,
+            u=pb.u if pb is not None else 0.0,
+            pending=self.pending is not None,
+            held=held,
+        )
 
     def _take_replan(self, new: Playback, index: int, old: Playback, correction: list[float]) -> bool:
         """Swap in a replanned plan whose sample 0 is `old`'s sample `index`; True when done with it."""
-        if self.playback is not old or self.state != "RUNNING" or old.ramping or old.rate != 1.0:
+        if self.playback is not old or self.state != S.RUNNING or old.ramping or old.rate != 1.0:
             return True  # the plan it was made from is gone or not streaming at full rate: drop it
         if old.u + old.step < index:
             return False  # not there yet: keep it for a later cycle
@@ -326,13 +489,17 @@ class RtLoop:
         return True
 
     def offer_replan(self, old: Playback, new_plan, index: int, correction: list[float]) -> bool:
-        """Queue a replanned plan (made by a worker thread) for the cycle to swap in at `index`."""
+        """Queue a replanned plan (made by a worker thread) for the cycle to swap in at `index`; a
+        newer one supersedes one still waiting. False if the loop is already past `index`."""
         new = Playback(new_plan, self.cycle_s, name=old.name)
-        with self.lock:
+
+        def offer() -> bool:
             if self.playback is not old or old.u > index:
                 return False
             self.pending = (new, index, old, correction)
             return True
+
+        return self.submit(offer)
 
     def _limit_problem(self, q, ahead) -> Fault | None:
         for i in range(5):
@@ -355,7 +522,7 @@ class RtLoop:
                 )
         return None
 
-    def _record(self, deadline: int, jitter: int, busy: int) -> None:
+    def _record(self, deadline: int, jitter: int, busy: int, held: bool) -> None:
         rec = self.record
         if rec is None:
             return
@@ -371,19 +538,20 @@ class RtLoop:
         row["ferr"] = self.ferr
         row["jitter_us"] = jitter / 1000.0
         row["busy_us"] = busy / 1000.0
+        row["held"] = held
         rec.commit()
 
-    # -- job progress (under the lock, once per cycle) --------------------------------------------
+    # -- job progress (in the cycle) ----------------------------------------------------------------
     def _advance_job(self) -> None:
         pb, job = self.playback, self.job
         if pb is None:
             return
         state = self.state
-        if state in ("PAUSING", "STOPPING", "FAULT") and pb.stopped:
+        if state in (S.PAUSING, S.STOPPING, S.FAULT) and pb.stopped:
             self._stopped(pb, job)
-        elif state in ("RUNNING", "MOVING") and pb.done:
-            if self._rejoin_to is not None:  # back on the paused path: continue it
-                self.playback, self._rejoin_to = self._rejoin_to, None
+        elif state in (S.RUNNING, S.MOVING) and pb.done:
+            if self.rejoin_to is not None:  # back on the paused path: continue it
+                self.playback, self.rejoin_to = self.rejoin_to, None
                 self.playback.ramp_to(1.0, self._start_cycles())
                 return
             if job is not None and job.phase + 1 < len(job.plans):
@@ -395,10 +563,11 @@ class RtLoop:
             if all(abs(a - f) <= t for a, f, t in zip(self.actual_q, final, self.end_tol)):
                 self.hold_q = list(final)
                 self.playback = None
+                self.pending = None
                 if job is not None:
                     job.state, job.ended = "completed", time.time()
                     self.event("job_end", job=job.name, result="completed", final_axes=self.actual_q[:])
-                self._set_state("IDLE", reason=f"{pb.name} completed")
+                self._set_state(S.IDLE, reason=f"{pb.name} completed")
             else:
                 if job is not None:
                     job.state = "settling"
@@ -416,176 +585,207 @@ class RtLoop:
     def _stopped(self, pb: Playback, job: Job | None) -> None:
         q, _ = pb.sample(pb.u)
         where = {"index": pb.u, "phase": job.phase if job else 0, "axes": dict(zip(AXIS_NAMES, q))}
-        if self.state == "STOPPING" or job is None:
+        if self.state == S.STOPPING or job is None:
             self.hold_q = [q[i] if h is None else h for i, h in enumerate(self.override)]
-            self.playback = self._rejoin_to = None
+            self.playback = self.rejoin_to = self.pending = None
             self.override = [None] * 5
             if job is not None:
                 job.state, job.ended, job.paused_at = "aborted", time.time(), where
                 self.event("job_end", job=job.name, result="aborted", at=where)
-            self._set_state("IDLE" if self.state != "FAULT" else "FAULT", reason="stopped")
+            self._set_state(S.IDLE if self.state != S.FAULT else S.FAULT, reason="stopped")
             return
         if job is not None and not self._stop_recorded:
             self._stop_recorded = True
-            job.state = "faulted" if self.state == "FAULT" else "paused"
+            job.state = "faulted" if self.state == S.FAULT else "paused"
             job.paused_at = where
             self.event(
                 "job_paused", job=job.name, at=where, fault=self.fault.as_dict() if self.fault else None
             )
-        if self.state == "PAUSING":
-            self._set_state("PAUSED")
+        if self.state == S.PAUSING:
+            self._set_state(S.PAUSED)
 
     def _ramp_stop(self) -> None:
+        """Every axis along the path to a stop, together: one playback rate for all five, so the
+        coupled sliders B1 and B2 keep the plan's difference (the platform's pitch) all the way."""
         pb = self.playback
         self._stop_recorded = False
+        self.pending = None
         if pb is not None and not pb.stopped:
             n = stop_cycles(pb.velocity(), self.amax, self.cycle_s, self.cfg.gateway.stop_time_s)
             pb.ramp_to(0.0, n)
 
     def on_fault(self, fault: Fault) -> None:
-        """Controlled stop of all axes, state FAULT with the cause (first cause kept)."""
-        with self.lock:
-            if self.state == "FAULT":
-                return
-            self.fault = fault
-            if self.job is not None and self.playback is not None:
-                self.job.state = "faulted"
-            self._ramp_stop()
-            self._set_state("FAULT", cause=fault.as_dict())
-            if self.playback is None:
-                self.hold_q = [c / p for c, p in zip(self.cmd, self.cpu)]
+        """Controlled stop of all axes, state FAULT with the cause (first cause kept). Loop thread."""
+        if self.state == S.FAULT:
+            return
+        self.fault = fault
+        if self.job is not None and self.playback is not None:
+            self.job.state = "faulted"
+        self._ramp_stop()
+        self._set_state(S.FAULT, cause=fault.as_dict())
+        if self.playback is None:
+            self.hold_q = [c / p for c, p in zip(self.cmd, self.cpu)]
 
-    # -- commands (any thread) ---------------------------------------------------------------------
+    # -- commands (any thread; applied in the loop thread through submit) ----------------------------
     def current_q(self) -> list[float]:
-        with self.lock:
-            return list(self.actual_q)
+        """Actual axis values of the last cycle."""
+        snap = self.snapshot_now
+        return [c / p for c, p in zip(snap.actual, self.cpu)]
+
+    def begin_enabling(self) -> None:
+        self.submit(lambda: self._set_state(S.ENABLING))
+
+    def begin_disabling(self, reason: str) -> None:
+        """The drives are about to be disabled: leaving OPERATION ENABLED is no fault from now on."""
+        self.submit(lambda: self._set_state(S.DISABLING, reason=reason))
 
     def start_job(self, job: Job) -> None:
         job.playbacks = [Playback(p, self.cycle_s, name=job.name) for p in job.plans]
-        with self.lock:
-            self._require("start a job", "IDLE")
+
+        def start() -> None:
+            self.require("start a job", S.IDLE)
             self.job = job
             self.playback = job.playbacks[0]
             self._settle_cycles = 0
-            self._set_state("RUNNING", job=job.name)
-            self.event("job_start", job=job.name, phases=len(job.plans))
+            self._set_state(S.RUNNING, job=job.name)
+            self.event("job_start", job=job.name, id=job.id, phases=len(job.plans))
+
+        self.submit(start)
 
     def move(self, plan, name: str = "move") -> None:
         playback = Playback(plan, self.cycle_s, name=name)
-        with self.lock:
-            self._require("move", "IDLE")
+
+        def move() -> None:
+            self.require("move", S.IDLE)
             self.job = None
             self.playback = playback
-            self._set_state("MOVING", move=name)
+            self._settle_cycles = 0
+            self._set_state(S.MOVING, move=name)
+
+        self.submit(move)
 
     def pause(self) -> None:
-        with self.lock:
-            self._require("pause", "RUNNING", "MOVING")
+        def pause() -> None:
+            self.require("pause", S.RUNNING, S.MOVING)
             self._ramp_stop()
             if self.job is not None:
                 self.job.state = "pausing"
-            self._set_state("PAUSING")
+            self._set_state(S.PAUSING)
+
+        self.submit(pause)
 
     def resume(self) -> None:
         """Continue a paused job or move; if an axis is off the paused point, first rejoin it."""
-        with self.lock:
-            self._require("resume", "PAUSED")
+
+        def where() -> tuple:
+            self.require("resume", S.PAUSED)
             if not all(self.enabled):
                 off = [n for n, e in zip(AXIS_NAMES, self.enabled) if not e]
                 raise CommandError(f"cannot resume: axes not enabled: {', '.join(off)}")
-            path = self._rejoin_to or self.playback
-            q_path, _ = path.sample(path.u)
-            q_now = list(self.actual_q)
+            path = self.rejoin_to or self.playback
+            return path, path.sample(path.u)[0], list(self.actual_q)
+
+        path, q_path, q_now = self.submit(where)
         rejoin = None
         if any(abs(a - b) > t for a, b, t in zip(q_now, q_path, self.end_tol)):
-            move = plan_joint_move(self.platform, q_now, q_path, self.cycle_s)  # planned outside the lock
+            move = plan_joint_move(self.platform, q_now, q_path, self.cycle_s)  # planned outside the cycle
             rejoin = Playback(move, self.cycle_s, name="rejoin")
-        with self.lock:
-            self._require("resume", "PAUSED")
+
+        def resume() -> None:
+            self.require("resume", S.PAUSED)
+            if (self.rejoin_to or self.playback) is not path:
+                raise CommandError("cannot resume: the paused plan changed meanwhile")
             if rejoin is not None:
-                self._rejoin_to, self.playback = path, rejoin
+                self.rejoin_to, self.playback = path, rejoin
                 self.event("rejoin", to_index=path.u, seconds=rejoin.n * self.cycle_s)
             else:
-                self._rejoin_to, self.playback = None, path
+                self.rejoin_to, self.playback = None, path
                 path.ramp_to(1.0, self._start_cycles())
             self.override = [None] * 5
             if self.job is not None:
                 self.job.state = "running"
-            self._set_state("RUNNING" if self.job is not None else "MOVING")
+            self._set_state(S.RUNNING if self.job is not None else S.MOVING)
+
+        self.submit(resume)
 
     def _start_cycles(self) -> int:
         return stop_cycles(self._vmax_per_cycle(), self.amax, self.cycle_s, self.cfg.gateway.stop_time_s)
 
     def abort(self) -> None:
-        with self.lock:
-            self._require("abort", "RUNNING", "MOVING", "PAUSING", "PAUSED")
-            if self.state == "PAUSED":
-                self._set_state("STOPPING")
+        def abort() -> None:
+            self.require("abort", S.RUNNING, S.MOVING, S.PAUSING, S.PAUSED)
+            if self.state == S.PAUSED:
+                self._set_state(S.STOPPING)
                 self._stopped(self.playback, self.job)
                 return
             self._ramp_stop()
-            self._set_state("STOPPING")
+            self._set_state(S.STOPPING)
+
+        self.submit(abort)
 
     def clear_fault(self) -> None:
         """After the daemon reset the drives: FAULT -> PAUSED (job paused) or IDLE."""
-        with self.lock:
-            self._require("reset", "FAULT")
+
+        def clear() -> None:
+            self.require("reset", S.FAULT)
             if not all(self.enabled):
                 off = [n for n, e in zip(AXIS_NAMES, self.enabled) if not e]
                 raise CommandError(f"cannot clear the fault: axes not enabled: {', '.join(off)}")
+            pb = self.playback
+            if pb is not None and not pb.stopped:
+                raise CommandError("cannot clear the fault while the stop ramp is still running")
             self.fault = None
             for link in self.master.links:
                 link.emergencies.clear()
-            pb = self.playback
             if pb is not None:
-                if not pb.stopped:
-                    raise CommandError("cannot clear the fault while the stop ramp is still running")
                 if self.job is not None:
                     self.job.state = "paused"
-                self._set_state("PAUSED", reason="fault reset")
+                self._set_state(S.PAUSED, reason="fault reset")
             else:
                 self.hold_q = list(self.actual_q)
-                self._set_state("IDLE", reason="fault reset")
+                self._set_state(S.IDLE, reason="fault reset")
+
+        self.submit(clear)
 
     def _vmax_per_cycle(self) -> list[float]:
         return [self.cfg.axes[n].vmax * self.cycle_s for n in AXIS_NAMES]
 
-    def _require(self, what: str, *states: str) -> None:
-        if self.state not in states:
-            cause = f" ({self.fault.message})" if self.fault else ""
-            raise CommandError(f"cannot {what} in state {self.state}{cause}; needs {' or '.join(states)}")
+    def require(self, what: str, *states: LoopState) -> None:
+        """CommandError unless the loop is in one of `states` (checked again where it is applied)."""
+        state = self.state
+        if state not in states:
+            fault = self.fault
+            cause = f" ({fault.message})" if fault else ""
+            raise CommandError(f"cannot {what} in state {state}{cause}; needs {' or '.join(states)}")
 
-    # -- status ------------------------------------------------------------------------------
+    # -- status (any thread, from the published snapshot) --------------------------------------------
     def snapshot(self) -> dict:
         """State, axes, job, cycle statistics (for the status message)."""
-        with self.lock:
-            axes = {}
-            for i, (name, link) in enumerate(zip(AXIS_NAMES, self.master.links)):
-                axes[name] = {
-                    "node_id": link.node_id,
-                    "actual": self.actual_q[i],
-                    "target": self.cmd[i] / self.cpu[i],
-                    "actual_counts": link.actual,
-                    "target_counts": self.cmd[i],
-                    "following_error": self.ferr[i],
-                    "drive_state": link.state,
-                    "statusword": link.statusword,
-                    "nmt": link.nmt_state,
-                    "enabled": self.enabled[i],
-                }
-            job = self.job.as_dict(self.playback) if self.job is not None else None
-            out = {
-                "state": self.state,
-                "fault": self.fault.as_dict() if self.fault else None,
-                "axes": axes,
-                "job": job,
-                "pose": [v if math.isfinite(v) else None for v in self.pose],
-                "correction": list(self.correction),
+        snap = self.snapshot_now
+        axes = {}
+        for i, (name, link) in enumerate(zip(AXIS_NAMES, self.master.links)):
+            axes[name] = {
+                "node_id": link.node_id,
+                "actual": snap.actual[i] / self.cpu[i],
+                "target": snap.cmd[i] / self.cpu[i],
+                "actual_counts": snap.actual[i],
+                "target_counts": snap.cmd[i],
+                "following_error": snap.ferr[i],
+                "drive_state": drive_state(snap.statusword[i]),
+                "statusword": snap.statusword[i],
+                "nmt": snap.nmt[i],
+                "enabled": snap.enabled[i],
             }
-        # outside the lock: the loop must never wait for statistics
-        out["cycle"] = {
-            "count": self.cycle,
-            "period_ms": self.cfg.cycle_ms,
-            **self.stats.summary(_STATUS_WINDOW),
+        return {
+            "state": snap.state,
+            "fault": snap.fault.as_dict() if snap.fault else None,
+            "axes": axes,
+            "job": snap.job.as_dict(snap.playback) if snap.job is not None else None,
+            "pose": [v if math.isfinite(v) else None for v in snap.pose],
+            "correction": list(snap.correction),
+            "cycle": {
+                "count": snap.cycle,
+                "period_ms": self.cfg.cycle_ms,
+                **self.stats.summary(_STATUS_WINDOW),
+            },
         }
-        return out

@@ -7,6 +7,8 @@ are computed on demand, outside the cycle.
 - late: cycles whose RPDOs were not all written by their SYNC's ideal time (so the SYNC went late).
 - missed: cycle slots with no SYNC at all (the loop fell more than a whole period behind).
 - overrun: a cycle whose work ran past the next deadline.
+- held: cycles that repeated the previous targets because those may have missed their SYNC (the
+  kernel-timed SYNC went out while the RPDOs were being written); the plan waited one cycle.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ class CycleStats:
         self.late = 0
         self.missed = 0
         self.overruns = 0
+        self.held = 0
         self.consecutive_overruns = 0
         self._cpu0 = self._cpu1 = 0  # thread CPU time is per thread: sampled from the first record()
         self._wall0 = self._wall1 = 0
@@ -63,5 +66,6 @@ class CycleStats:
             "late": self.late,
             "missed": self.missed,
             "overruns": self.overruns,
+            "held": self.held,
             "cpu_share": (self._cpu1 - self._cpu0) / wall if wall > 0 else 0.0,
         }
