@@ -64,8 +64,12 @@ class DriveSet:
     def __iter__(self):
         return iter(self.drives.values())
 
-    def start(self) -> DriveSet:
-        """Connect, boot every node (boot-up message, heartbeat) and start the drives' clock."""
+    def start(self, clock: bool = True) -> DriveSet:
+        """Connect, boot every node (boot-up message, heartbeat) and start the drives' clock.
+
+        clock False: no wall-clock watchdogs and free-running ticks between SYNCs, for simulated
+        time, where a SYNC may come a wall-clock second late and every drive ticks on SYNC alone.
+        """
         if self.bus is None:
             self.bus = open_bus(self.cfg.can)
         self.network = canopen.Network(self.bus)
@@ -76,8 +80,9 @@ class DriveSet:
         for drive in self:
             drive.boot()
         self._stop.clear()
-        self._clock = threading.Thread(target=self._run_clock, name="drives-clock", daemon=True)
-        self._clock.start()
+        if clock:
+            self._clock = threading.Thread(target=self._run_clock, name="drives-clock", daemon=True)
+            self._clock.start()
         return self
 
     def stop(self) -> None:

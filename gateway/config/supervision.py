@@ -60,7 +60,7 @@ class GatewayConfig(Section):
     # (seen here: up to 33 ms on a 2-core VM); a late cycle is safe, only a long gap stops the cell.
     overrun_limit: Annotated[int, Field(ge=1)] = 25
     feedback_loss_cycles: Annotated[int, Field(ge=1)] = 50
-    stall_limit_ms: Annotated[float, Field(gt=0, le=10000)] = 80.0
+    stall_limit_ms: Annotated[float, Field(gt=0, le=10000)] = 250.0
     stop_time_s: Annotated[float, Field(ge=0, le=30)] = 0.0
     limit_margin_cycles: Annotated[int, Field(ge=0, le=1000)] = 5
     status_hz: Annotated[float, Field(ge=1, le=200)] = 20.0

@@ -12,6 +12,7 @@ import ctypes
 import os
 import sys
 import time
+from collections.abc import Callable
 from typing import Protocol
 
 _PR_SET_TIMERSLACK = 29
@@ -70,12 +71,18 @@ class MonotonicClock:
 
 
 class SteppedClock:
-    """Simulated time: `sleep_until` jumps straight to the deadline."""
+    """Simulated time: `sleep_until` jumps straight to the deadline, then calls `on_tick(now_ns)`.
+
+    The loop calls sleep_until once per cycle, right before its SYNC, so `on_tick` is where a
+    simulation runs what happens in that cycle (camera frames, the vision service, corrections) in
+    the loop's own thread: a run is deterministic however fast the machine is.
+    """
 
     stepped = True
 
-    def __init__(self, start_ns: int = 0):
+    def __init__(self, start_ns: int = 0, on_tick: Callable[[int], None] | None = None):
         self._now = start_ns
+        self.on_tick = on_tick
 
     def now_ns(self) -> int:
         return self._now
@@ -85,6 +92,8 @@ class SteppedClock:
 
     def sleep_until(self, deadline_ns: int) -> None:
         self._now = max(self._now, deadline_ns)
+        if self.on_tick is not None:
+            self.on_tick(self._now)
 
     def release(self) -> None:
         pass

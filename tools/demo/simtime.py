@@ -1,0 +1,196 @@
+"""The whole cell in simulated time: `cellgate demo --sim-time`.
+
+The same daemon code (Gateway: master, real-time loop, run record, Corrector), the same simulated
+drives on python-can's virtual bus, the plant, the camera renderer and the vision service, on a
+`SteppedClock` instead of the wall clock: as fast as the CPU allows, and deterministic for a seed.
+
+Every cycle, in the loop's thread (SteppedClock.on_tick, right before the cycle's SYNC):
+- a camera frame is due every 1 / camera.rate_hz s of simulated time from the job's start: the
+  plant gives the true target pose in the real nacelle frame for the drives' actual positions, the
+  renderer draws it (seeded noise) and the vision service measures it;
+- the pose is delivered to the Corrector at its stamp plus the vision's processing latency,
+  modelled from the service's measured times (VISION_LATENCY_S per stage), not from this
+  machine's, so the outcome does not depend on how busy the machine is;
+- the Corrector's tick runs every TICK_S of simulated time (the final alignment's steps).
+
+Wall-clock supervision (heartbeat ages, the drives' SYNC-loss watchdog) is meaningless in simulated
+time, where a cycle that renders a frame takes 0.1 s of wall time and none of simulated time: those
+windows are opened wide; everything the loop decides on its own clock runs as in the daemon.
+"""
+
+from __future__ import annotations
+
+import heapq
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+import can
+import numpy as np
+import yaml
+
+from drives.driveset import DriveSet
+from drives.plant import CalibrationError, CellPlant
+from gateway.config import AXIS_NAMES, CellConfig, load_config
+from gateway.daemon import Gateway
+from gateway.messaging.gateway import StartRequest
+from gateway.messaging.vision import CameraFrame
+from gateway.record import read_record
+from gateway.rt.clock import SteppedClock
+from gateway.trajectory.path import load_path
+from vision.render import Effects, render_frame
+from vision.service import VisionService
+
+from .cell import record_figures
+
+VISION_LATENCY_S = {"ellipse": 0.10, "lowrank": 0.10, "track": 0.012, "none": 0.012}
+"""Capture to publication per stage, s: medians of tools/bench/vision.py (full solve ~100 ms,
+tracking ~9 ms) plus a few ms of transport."""
+TICK_S = 0.02
+CAMERA_RATE_HZ = 2.0
+"""The simulated camera's frame rate (a real one gives 10-30 Hz; each simulated frame costs ~0.25 s of rendering and measuring here)."""
+
+
+def sim_config(base: CellConfig, workdir: Path, seed: int) -> CellConfig:
+    """The base cell for a simulated-time run: a private virtual channel, the record in workdir,
+    wall-clock windows opened (see the module docstring)."""
+    data = base.model_dump(mode="json")
+    for section, key in (("trajectory", "path"), ("drives", "eds"), ("laser", "calibration")):
+        if data[section].get(key):
+            data[section][key] = str(base.resolve(data[section][key]))
+    data["can"].update(interface="virtual", channel=f"sim-{uuid.uuid4().hex[:8]}")
+    data["gateway"].update(record_dir=str(workdir / "runs"), rt_priority=0, heartbeat_timeout_ms=60000.0)
+    data["camera"]["rate_hz"] = CAMERA_RATE_HZ
+    path = workdir / "cell.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return load_config(path)
+
+
+class SimCamera:
+    """Camera, vision service and the hand-over of poses, run from the stepped clock's tick."""
+
+    def __init__(self, cfg: CellConfig, gw: Gateway, plant: CellPlant, seed: int, corrected: bool):
+        self.cfg, self.gw, self.plant, self.corrected = cfg, gw, plant, corrected
+        self.rng = np.random.default_rng(seed)
+        self.effects = Effects(supersample=4)
+        self.vision = VisionService(cfg)
+        self.period = 1.0 / cfg.camera.rate_hz
+        self.next_frame: float | None = None
+        self.next_tick = 0.0
+        self.seq = 0
+        self.due: list[tuple[float, int, dict]] = []
+        self.frames = 0
+        self.job_started_s: float | None = None
+
+    def on_tick(self, now_ns: int) -> None:
+        t = now_ns * 1e-9
+        loop, corrector = self.gw.loop, self.gw.corrector
+        snap = loop.snapshot_now
+        if self.job_started_s is None:
+            if snap.job is None:
+                return
+            self.job_started_s = t
+            self.next_frame = t
+        while self.due and self.due[0][0] <= t:
+            _, _, message = heapq.heappop(self.due)
+            corrector.handle(message, t)
+        if self.corrected and t >= self.next_frame:
+            self.next_frame += self.period
+            self._frame(t, snap)
+        if t >= self.next_tick:
+            self.next_tick = t + TICK_S
+            corrector.tick(t)
+
+    def _frame(self, t: float, snap) -> None:
+        counts = np.array(snap.actual)
+        q = self.plant.platform.joints.from_counts(counts)
+        img = render_frame(self.cfg, self.plant.target_in_B(q), self.rng, self.effects)
+        h, w = img.shape
+        meta = CameraFrame(stamp=t, seq=self.seq, width=w, height=h)
+        self.seq += 1
+        pose = self.vision.handle(meta, img)
+        self.frames += 1
+        heapq.heappush(self.due, (t + VISION_LATENCY_S[pose.stage], self.seq, pose.model_dump()))
+
+
+def run_sim(
+    base: CellConfig,
+    error: CalibrationError,
+    corrected: bool,
+    seed: int = 1,
+    log=print,
+    keep: Path | None = None,
+    timeout_s: float = 900.0,
+) -> dict:
+    """One run of the standard path in simulated time; the RUN object of `cellgate demo --json`."""
+    with tempfile.TemporaryDirectory(prefix="cellgate-sim-") as tmp:
+        workdir = Path(tmp) if keep is None else keep
+        workdir.mkdir(parents=True, exist_ok=True)
+        cfg = sim_config(base, workdir, seed)
+        plant = CellPlant(cfg, error)
+        clock = SteppedClock()
+        drives = DriveSet(cfg, can.Bus(interface="virtual", channel=cfg.can.channel)).start(clock=False)
+        gw = Gateway(cfg, bus=can.Bus(interface="virtual", channel=cfg.can.channel), clock=clock)
+        gw.loop.feedback_wait_s = 5.0  # the drives answer every SYNC before the loop goes on
+        camera = SimCamera(cfg, gw, plant, seed, corrected)
+        clock.on_tick = camera.on_tick
+        wall0 = time.monotonic()
+        try:
+            gw.configure()
+            gw.activate()
+            started = gw.command("start", StartRequest())
+            log(f"{'corrected' if corrected else 'uncorrected'} run (simulated time): job {started['job']} started")
+            status = _wait_end(gw, cfg, timeout_s, log)
+        finally:
+            gw.close()
+            drives.stop()
+        wall = time.monotonic() - wall0
+        counts = np.array([status["axes"][n]["actual_counts"] for n in AXIS_NAMES])
+        q_end = plant.platform.joints.from_counts(counts)
+        distance, angle = plant.error_to(q_end, load_path(cfg)[-1])
+        header, cycles, events = read_record(gw.record.path)
+        c = status["corrections"]
+        job = status["job"]
+        simulated = float(cycles["t_s"][-1] - cycles["t_s"][0]) if len(cycles) else 0.0
+        return {
+            "final_position_error_mm": distance,
+            "final_angle_error_deg": angle,
+            "corrections": int(c.get("applied", 0)),
+            "corrections_refused": int(c.get("rejected", 0)) + int(c.get("invalid", 0)),
+            "poses_fused": int(c.get("fused", 0)),
+            "final_alignment": c.get("final"),
+            "estimate": c.get("estimate"),
+            "job": job["state"] if job else None,
+            "fault": status["fault"]["message"] if status["fault"] else None,
+            "frames": camera.frames,
+            **record_figures(cfg, header, cycles, events),
+            "simulated_s": simulated,
+            "wall_s": wall,
+        }
+
+
+def _wait_end(gw: Gateway, cfg: CellConfig, timeout_s: float, log) -> dict:
+    """Wait (wall clock) until the job and its final alignment have ended; the last status."""
+    deadline = time.monotonic() + timeout_s
+    last = -1.0
+    while time.monotonic() < deadline:
+        status = gw.status()
+        job, final = status["job"], status["corrections"].get("final")
+        if job is None or status["fault"]:
+            if status["fault"]:
+                return status
+        elif job["state"] in ("aborted", "faulted"):
+            return status
+        elif job["state"] == "completed":
+            final_pending = cfg.correction.final_align and status["corrections"].get("estimate", {}).get("trusted")
+            if not final_pending or (final and final["state"] in ("done", "failed")):
+                if status["state"] == "IDLE":
+                    return status
+        progress = (job or {}).get("progress") or 0.0
+        if job and progress - last >= 0.1:
+            last = progress
+            c = status["corrections"]
+            log(f"  phase {job['phase'] + 1}/{job['phases']} {100 * progress:5.1f}%  corrections {c.get('applied', 0)}")
+        time.sleep(0.05)
+    raise TimeoutError(f"the simulated job did not end within {timeout_s:g} s of wall time")
