@@ -19,7 +19,7 @@ from gateway.messaging import MessageError
 from gateway.record import CYCLE_DTYPE, RunRecord, read_record
 from gateway.rt.motion import Playback, stop_cycles
 from gateway.trajectory import plan_joint_move
-from tools.cli.commands.candump import Decoder, read_log
+from gateway.master.decode import Decoder, read_log
 
 
 def test_frame_bits_match_the_brief():

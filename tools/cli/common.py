@@ -66,3 +66,41 @@ def table(rows: Sequence[Sequence[Any]], header: Sequence[str]) -> str:
     ]
     lines.insert(1, "  ".join("-" * w for w in widths))
     return "\n".join(lines)
+
+
+def bus_spec(text: str) -> tuple[str, str]:
+    """argparse type of --bus: IFACE:CHANNEL, e.g. socketcan:vcan0."""
+    from gateway.config.bus import BUS_INTERFACES
+
+    iface, sep, channel = text.partition(":")
+    if not sep or iface not in BUS_INTERFACES or not channel:
+        raise argparse.ArgumentTypeError(
+            f"--bus takes INTERFACE:CHANNEL ({', '.join(BUS_INTERFACES)}), not {text!r}"
+        )
+    return iface, channel
+
+
+def add_bus(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--bus", type=bus_spec, metavar="IFACE:CHANNEL", help="override the config's can: e.g. socketcan:vcan0"
+    )
+
+
+def bus_config_of(args: argparse.Namespace, **overrides: Any) -> CellConfig:
+    """The config with the --bus override (and any other section overrides) applied."""
+    if getattr(args, "bus", None):
+        overrides["can"] = {"interface": args.bus[0], "channel": args.bus[1]}
+    return load_config(args.config, overrides=overrides or None)
+
+
+def subcommand(
+    sub: argparse._SubParsersAction, name: str, help: str, example: str, description: str = ""
+) -> argparse.ArgumentParser:
+    """A subcommand parser whose --help ends with an example command line."""
+    return sub.add_parser(
+        name,
+        help=help,
+        description=description or help[:1].upper() + help[1:] + ".",
+        epilog=f"example:\n  {example}",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
