@@ -125,3 +125,37 @@ def check_bus_load(cfg: CellConfig, layout: PdoLayout | None = None) -> BusLoad:
             f"{load.min_cycle_ms(limit):.3f} with the {layout.name} PDO layout{hint}"
         )
     return load
+
+
+def _crc15(bits: list[int]) -> int:
+    crc = 0
+    for bit in bits:
+        feedback = bit ^ ((crc >> 14) & 1)
+        crc = (crc << 1) & 0x7FFF
+        if feedback:
+            crc ^= 0x4599
+    return crc
+
+
+def exact_frame_bits(can_id: int, data: bytes) -> int:
+    """Bits a classic 11-bit-id data frame takes on the bus, with its actual stuff bits and the
+    3-bit intermission: between frame_bits()'s nominal and worst case (used to measure bus load)."""
+    if not 0 <= can_id <= 0x7FF or len(data) > 8:
+        raise ValueError(f"not a classic 11-bit CAN frame: id 0x{can_id:X}, {len(data)} bytes")
+
+    def msb_first(value: int, width: int) -> list[int]:
+        return [(value >> i) & 1 for i in range(width - 1, -1, -1)]
+
+    # SOF, identifier, RTR, IDE, r0, DLC, data: then the CRC over all of them; stuffing covers SOF..CRC
+    bits = [0, *msb_first(can_id, 11), 0, 0, 0, *msb_first(len(data), 4)]
+    for byte in data:
+        bits += msb_first(byte, 8)
+    bits += msb_first(_crc15(bits), 15)
+    stuffed, run, last = 0, 0, -1
+    for bit in bits:
+        run = run + 1 if bit == last else 1
+        last = bit
+        if run == 5:  # a complementary stuff bit follows, and starts the next run
+            stuffed += 1
+            last, run = 1 - bit, 1
+    return len(bits) + stuffed + 13  # CRC delimiter, ACK slot and delimiter, EOF (7), intermission (3)

@@ -222,6 +222,16 @@ class Session:
         seen = self.heartbeats.get(node_id)
         return None if seen is None else NMT_STATES.get(seen[0], f"0x{seen[0]:02X}")
 
+    def wait_any_heartbeat(self, node_id: int, deadline: float) -> bool:
+        """Whether a heartbeat of the node has been received by `deadline`."""
+        with self._cond:
+            while node_id not in self.heartbeats:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+            return True
+
     def wait_heartbeat(self, node_id: int, state: int, after: float, deadline: float) -> float | None:
         """When a heartbeat (or boot-up, state 0) with `state` arrived after `after`; None at `deadline`."""
         with self._cond:
