@@ -230,7 +230,7 @@ def _python_can_log(path: Path) -> Iterator[tuple[float, str, int, bytes]]:
                 continue
             channel = "" if msg.channel is None else str(msg.channel)
             yield msg.timestamp, channel, msg.arbitration_id, bytes(msg.data)
-    except (ValueError, IndexError, KeyError, struct.error) as exc:
+    except Exception as exc:  # each python-can reader has its own errors (BLFParseError, struct.error, ...)
         raise ValueError(f"{path}: not a readable {path.suffix} log: {exc}") from None
 
 

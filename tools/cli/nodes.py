@@ -75,7 +75,7 @@ def resolve_object(od, text: str):
         subs = ", ".join(f"0x{obj.index:04X}:{v.subindex} {v.name}" for v in obj.values())
         raise CliError(f"object {text!r} is a record; give a sub-index: {subs}")
     try:
-        return obj[int(sub, 0)]
+        return obj.subindices[int(sub, 0)]  # not obj[sub]: an ODArray makes up any sub-index asked for
     except (KeyError, ValueError):
         raise CliError(f"unknown object {text!r}: 0x{obj.index:04X} has no sub-index {sub}") from None
 
