@@ -78,7 +78,9 @@ def test_sdo_write_in_axis_units_changes_what_a_read_shows(drives, capsys):
     assert drives["X"].node.sdo[0x6065].raw == round(0.25 * cpu)
     assert main(["sdo", "write", "C", "0x607D:2", "12345", *BUS]) == 0
     capsys.readouterr()
-    assert run_json(capsys, "sdo", "read", "C", "607D:2")["name"] == "Software position limit.Max position limit"
+    assert (
+        run_json(capsys, "sdo", "read", "C", "607D:2")["name"] == "Software position limit.Max position limit"
+    )
 
 
 def test_sdo_abort_is_decoded_to_its_cia301_meaning(drives, capsys):
@@ -125,7 +127,11 @@ def test_record_then_replay_then_decode_again(drives, tmp_path, capsys):
     )
     recorder.start()
     time.sleep(0.3)
-    sent = [(0x000, b"\x80\x00"), (0x603, bytes.fromhex("2F60600008000000")), (0x083, bytes.fromhex("1186110000000000"))]
+    sent = [
+        (0x000, b"\x80\x00"),
+        (0x603, bytes.fromhex("2F60600008000000")),
+        (0x083, bytes.fromhex("1186110000000000")),
+    ]
     for can_id, data in sent:
         sender.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
     recorder.join()
@@ -214,7 +220,7 @@ def test_a_malformed_log_is_one_line_for_replay_and_candump(tmp_path, capsys):
     log = tmp_path / "bad.log"
     log.write_text(log_line(1.0, "vcan0", 0x701, b"\x05") + "\nnot a frame\n")
     for argv in (["replay", str(log), *BUS], ["candump", "--file", str(log)]):
-        assert f"bad.log:2: not a candump -L line: 'not a frame'" in one_error_line(capsys, *argv)
+        assert "bad.log:2: not a candump -L line: 'not a frame'" in one_error_line(capsys, *argv)
 
 
 @pytest.mark.parametrize(

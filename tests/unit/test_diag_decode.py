@@ -37,9 +37,14 @@ def test_candump_lines_round_trip(tmp_path_factory, items):
 
 
 def test_python_can_reads_what_record_writes_and_the_other_formats_read_back(tmp_path):
-    msgs = [can.Message(timestamp=1797000000.5 + k / 100, arbitration_id=0x181 + k, data=bytes([k, 2, 3])) for k in range(4)]
+    msgs = [
+        can.Message(timestamp=1797000000.5 + k / 100, arbitration_id=0x181 + k, data=bytes([k, 2, 3]))
+        for k in range(4)
+    ]
     log = tmp_path / "dump.log"
-    log.write_text("".join(log_line(m.timestamp, "vcan0", m.arbitration_id, bytes(m.data)) + "\n" for m in msgs))
+    log.write_text(
+        "".join(log_line(m.timestamp, "vcan0", m.arbitration_id, bytes(m.data)) + "\n" for m in msgs)
+    )
     back = list(can.CanutilsLogReader(str(log)))
     assert [(m.arbitration_id, bytes(m.data), m.channel) for m in back] == [
         (m.arbitration_id, bytes(m.data), "vcan0") for m in msgs
@@ -55,7 +60,14 @@ def test_python_can_reads_what_record_writes_and_the_other_formats_read_back(tmp
 
 @pytest.mark.parametrize(
     "line",
-    ["(1.0) vcan0 181", "1.0 vcan0 181#00", "(x) vcan0 181#00", "(1.0) vcan0 18Z#00", "(1.0) vcan0 181#0", "junk"],
+    [
+        "(1.0) vcan0 181",
+        "1.0 vcan0 181#00",
+        "(x) vcan0 181#00",
+        "(1.0) vcan0 18Z#00",
+        "(1.0) vcan0 181#0",
+        "junk",
+    ],
 )
 def test_a_malformed_candump_line_names_file_and_line(tmp_path, line):
     path = tmp_path / "bad.log"
@@ -67,7 +79,7 @@ def test_a_malformed_candump_line_names_file_and_line(tmp_path, line):
 def test_an_unreadable_binary_log_is_one_error(tmp_path):
     path = tmp_path / "bad.blf"
     path.write_bytes(b"not a blf file at all" * 4)
-    with pytest.raises(ValueError, match="bad.blf"):
+    with pytest.raises(ValueError, match=r"bad\.blf"):
         list(read_log(path))
 
 

@@ -14,12 +14,12 @@ from gateway.busload import BusLoadError, bus_load, check_bus_load, frame_bits
 from gateway.config import AXIS_NAMES, load_config
 from gateway.daemon.service import parse_request
 from gateway.kinematics import PosePlatform
+from gateway.master.decode import Decoder, read_log
 from gateway.master.layout import LAYOUTS
 from gateway.messaging import MessageError
 from gateway.record import CYCLE_DTYPE, RunRecord, read_record
 from gateway.rt.motion import Playback, stop_cycles
 from gateway.trajectory import plan_joint_move
-from gateway.master.decode import Decoder, read_log
 
 
 def test_frame_bits_match_the_brief():

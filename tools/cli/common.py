@@ -82,7 +82,10 @@ def bus_spec(text: str) -> tuple[str, str]:
 
 def add_bus(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--bus", type=bus_spec, metavar="IFACE:CHANNEL", help="override the config's can: e.g. socketcan:vcan0"
+        "--bus",
+        type=bus_spec,
+        metavar="IFACE:CHANNEL",
+        help="override the config's can: e.g. socketcan:vcan0",
     )
 
 

@@ -16,9 +16,18 @@ from collections.abc import Callable
 
 from gateway.config import AXIS_UNITS, CellConfig
 
-from .common import CliError
+from .common import CliError, finite_float
 
 HEARTBEAT = 0x700
+
+
+def add_timeout(parser) -> None:
+    parser.add_argument(
+        "--timeout",
+        type=finite_float,
+        metavar="S",
+        help="wait this long for each SDO answer, s (default gateway.sdo_timeout_s)",
+    )
 
 
 def node_label(cfg: CellConfig, node_id: int) -> str:

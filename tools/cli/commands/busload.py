@@ -9,6 +9,7 @@ the load over the whole time, and per cycle (frames between two SYNCs) the mean 
 from __future__ import annotations
 
 import argparse
+import itertools
 import statistics
 import time
 
@@ -25,7 +26,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config(p)
     add_bus(p)
     add_json(p)
-    p.add_argument("--measure", type=finite_float, metavar="S", help="also measure the live bus for S seconds")
+    p.add_argument(
+        "--measure", type=finite_float, metavar="S", help="also measure the live bus for S seconds"
+    )
     p.set_defaults(func=run)
 
 
@@ -69,7 +72,7 @@ def measure(cfg, seconds: float) -> dict:
         "cycle_share_max": None,
     }
     if len(syncs) >= 2:
-        period_ms = 1000 * statistics.median(b - a for a, b in zip(syncs, syncs[1:]))
+        period_ms = 1000 * statistics.median(b - a for a, b in itertools.pairwise(syncs))
         out |= {
             "cycle_ms": round(period_ms, 4),
             "cycle_bits_mean": round(statistics.fmean(cycle_bits), 1),
@@ -82,7 +85,8 @@ def measure(cfg, seconds: float) -> dict:
 def text(d: dict) -> str:
     c = d["computed"]
     lines = [
-        f"computed ({c['layout']} PDO layout, {c['axes']} axes, {c['cycle_ms']:g} ms cycle, {c['bitrate']} bit/s):",
+        f"computed ({c['layout']} PDO layout, {c['axes']} axes, {c['cycle_ms']:g} ms cycle, "
+        f"{c['bitrate']} bit/s):",
         f"  {c['nominal_bits']} bits nominal, {c['worst_bits']} worst case = {c['worst_ms']:.3f} ms: "
         f"{100 * c['nominal_share']:.1f}% nominal, {100 * c['worst_share']:.1f}% worst case "
         f"(limit {100 * c['max_share']:.0f}%, {'fits' if c['fits'] else 'does NOT fit'}; "
@@ -91,13 +95,14 @@ def text(d: dict) -> str:
     m = d.get("measured")
     if m:
         lines.append(
-            f"measured over {m['seconds']:g} s: {m['frames']} frames, {m['bits']} bits: load {100 * m['load']:.1f}% "
-            f"({100 * m['nominal_load']:.1f}% without stuff bits)"
+            f"measured over {m['seconds']:g} s: {m['frames']} frames, {m['bits']} bits: "
+            f"load {100 * m['load']:.1f}% ({100 * m['nominal_load']:.1f}% without stuff bits)"
         )
         if m["cycle_ms"] is not None:
             lines.append(
-                f"  {m['syncs']} SYNCs, cycle {m['cycle_ms']:.3f} ms: {m['cycle_bits_mean']:.0f} bits per cycle "
-                f"on average, busiest {m['cycle_bits_max']} bits = {100 * m['cycle_share_max']:.1f}% of the cycle"
+                f"  {m['syncs']} SYNCs, cycle {m['cycle_ms']:.3f} ms: {m['cycle_bits_mean']:.0f} bits "
+                f"per cycle on average, busiest {m['cycle_bits_max']} bits = "
+                f"{100 * m['cycle_share_max']:.1f}% of the cycle"
             )
         else:
             lines.append("  no SYNC on the bus: no cycle to compare")

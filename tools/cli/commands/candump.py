@@ -25,7 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config(p)
     add_bus(p)
     add_json(p)
-    p.add_argument("--file", metavar="LOG", help="a log file instead of the live bus (candump -L, .asc, .blf, .trc)")
+    p.add_argument(
+        "--file", metavar="LOG", help="a log file instead of the live bus (candump -L, .asc, .blf, .trc)"
+    )
     p.add_argument("--count", type=integer, metavar="N", help="stop after N frames")
     p.add_argument(
         "--layout",

@@ -13,8 +13,18 @@ import json
 import sys
 import time
 
-from ..common import CliError, add_bus, add_config, add_json, bus_config_of, emit, finite_float, integer, subcommand
-from ..nodes import Session, axis_of, in_units, resolve_node
+from ..common import (
+    CliError,
+    add_bus,
+    add_config,
+    add_json,
+    bus_config_of,
+    emit,
+    finite_float,
+    integer,
+    subcommand,
+)
+from ..nodes import Session, add_timeout, axis_of, in_units, resolve_node
 
 _SDO = {
     "statusword": 0x6041,
@@ -39,11 +49,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_bus(p)
     add_json(p)
     p.add_argument("--watch", action="store_true", help="keep printing, one line (or JSON object) per sample")
-    p.add_argument("--interval", type=finite_float, default=0.5, metavar="S", help="--watch period, s (default 0.5)")
-    p.add_argument("--count", type=integer, metavar="N", help="with --watch: stop after N samples")
     p.add_argument(
-        "--timeout", type=finite_float, metavar="S", help="each SDO read, s (default gateway.sdo_timeout_s)"
+        "--interval", type=finite_float, default=0.5, metavar="S", help="--watch period, s (default 0.5)"
     )
+    p.add_argument("--count", type=integer, metavar="N", help="with --watch: stop after N samples")
+    add_timeout(p)
     p.set_defaults(func=run)
 
 
@@ -151,5 +161,3 @@ def run(args: argparse.Namespace) -> int:
         except BrokenPipeError:
             sys.stderr.close()
     return 0
-
-

@@ -17,18 +17,7 @@ import sys
 import threading
 from pathlib import Path
 
-from gateway.config.bus import BUS_INTERFACES
-
-from ..common import CliError, add_config, config_of, integer
-
-
-def _bus(text: str) -> tuple[str, str]:
-    iface, sep, channel = text.partition(":")
-    if not sep or iface not in BUS_INTERFACES or not channel:
-        raise argparse.ArgumentTypeError(
-            f"--bus takes INTERFACE:CHANNEL ({', '.join(BUS_INTERFACES)}), not {text!r}"
-        )
-    return iface, channel
+from ..common import CliError, add_bus, add_config, config_of, integer
 
 
 def _node_value(text: str) -> tuple[str, str]:
@@ -47,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "fault NODE CODE, status [NODE] (NODE: node id or axis name).",
     )
     add_config(p)
-    p.add_argument("--bus", type=_bus, metavar="IFACE:CHANNEL", help="override can: e.g. socketcan:vcan0")
+    add_bus(p)
     p.add_argument("--cycle-ms", type=float, metavar="MS", help="expected SYNC period (0x1006), ms")
     p.add_argument(
         "--heartbeat-ms", type=integer, metavar="MS", help="heartbeat producer period (0x1017), ms"

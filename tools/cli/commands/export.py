@@ -24,7 +24,14 @@ import numpy as np
 from ..common import CliError, add_json, emit, subcommand
 from ..runs import CORRECTION_NAMES, COUNT_FIELDS, POSE_NAMES, Run, load_run
 
-_JSON_TYPES = ((bool, "boolean"), (int, "integer"), (float, "number"), (str, "string"), (list, "array"), (dict, "object"))
+_JSON_TYPES = (
+    (bool, "boolean"),
+    (int, "integer"),
+    (float, "number"),
+    (str, "string"),
+    (list, "array"),
+    (dict, "object"),
+)
 _NAMED = {"pose": POSE_NAMES, "correction": CORRECTION_NAMES}
 _NUMBER = ["number", "null"]  # null where the record holds NaN
 _SCALAR_TYPES = {"t_s": "number", "cycle": "integer"}
@@ -137,7 +144,9 @@ def write_mcap(run: Run, path: Path) -> dict:
     by_kind: dict[str, list[dict]] = {}
     for e in run.events:
         t_s = run.event_t_s(e, offset)
-        by_kind.setdefault(str(e.get("kind", "unknown")), []).append({**e, **({"t_s": t_s} if t_s is not None else {})})
+        by_kind.setdefault(str(e.get("kind", "unknown")), []).append(
+            {**e, **({"t_s": t_s} if t_s is not None else {})}
+        )
     with open(path, "wb") as f:
         writer = Writer(f)
         writer.start(profile="", library="cellgate")

@@ -36,7 +36,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_bus(p)
     add_json(p)
     p.add_argument(
-        "--timeout", type=finite_float, default=1.0, metavar="S", help="wait for the confirming heartbeat, s (default 1)"
+        "--timeout",
+        type=finite_float,
+        default=1.0,
+        metavar="S",
+        help="wait for the confirming heartbeat, s (default 1)",
     )
     p.add_argument("--no-wait", action="store_true", help="send the command only")
     p.set_defaults(func=run)
@@ -74,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
     out = {
         "command": args.verb,
         "nodes": [
-            {"id": n, "axis": axis_of(cfg, n), "label": node_label(cfg, n), "state": s} for n, s in states.items()
+            {"id": n, "axis": axis_of(cfg, n), "label": node_label(cfg, n), "state": s}
+            for n, s in states.items()
         ],
     }
     emit(out, args.json, text)

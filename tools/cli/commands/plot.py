@@ -113,7 +113,9 @@ def plot_axes(run: Run, out: Path) -> Path | None:
 def plot_timing(run: Run, out: Path) -> Path | None:
     import matplotlib.pyplot as plt
 
-    fields = [(n, label) for n, label in (("jitter_us", "SYNC jitter"), ("busy_us", "cycle work")) if run.has(n)]
+    fields = [
+        (n, label) for n, label in (("jitter_us", "SYNC jitter"), ("busy_us", "cycle work")) if run.has(n)
+    ]
     if not fields or not len(run.rows):
         return None
     fig, axes = plt.subplots(1, len(fields), figsize=(6 * len(fields), 4), squeeze=False)
@@ -145,7 +147,15 @@ def run(args: argparse.Namespace) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise CliError(f"--out {args.out}: {exc.strerror or exc}") from None
-    written = [p for p in (plot_path(record, cfg, args.out), plot_axes(record, args.out), plot_timing(record, args.out)) if p]
+    written = [
+        p
+        for p in (
+            plot_path(record, cfg, args.out),
+            plot_axes(record, args.out),
+            plot_timing(record, args.out),
+        )
+        if p
+    ]
     marks = record.marks()
     out = {
         "run": str(record.path),

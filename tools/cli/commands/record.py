@@ -13,7 +13,17 @@ import sys
 import threading
 import time
 
-from ..common import CliError, add_bus, add_config, add_json, bus_config_of, emit, finite_float, integer, subcommand
+from ..common import (
+    CliError,
+    add_bus,
+    add_config,
+    add_json,
+    bus_config_of,
+    emit,
+    finite_float,
+    integer,
+    subcommand,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

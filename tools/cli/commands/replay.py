@@ -25,7 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config(p)
     add_bus(p)
     add_json(p)
-    p.add_argument("--rate", type=finite_float, default=1.0, metavar="X", help="speed factor (default 1: as recorded)")
+    p.add_argument(
+        "--rate", type=finite_float, default=1.0, metavar="X", help="speed factor (default 1: as recorded)"
+    )
     p.set_defaults(func=run)
 
 

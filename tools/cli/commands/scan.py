@@ -13,8 +13,18 @@ import argparse
 import struct
 import time
 
-from ..common import CliError, add_bus, add_config, add_json, bus_config_of, emit, finite_float, subcommand, table
-from ..nodes import Session, axis_of
+from ..common import (
+    CliError,
+    add_bus,
+    add_config,
+    add_json,
+    bus_config_of,
+    emit,
+    finite_float,
+    subcommand,
+    table,
+)
+from ..nodes import Session, add_timeout, axis_of
 
 SDO_REQUEST, SDO_RESPONSE = 0x600, 0x580
 _UPLOAD_1000 = bytes([0x40, 0x00, 0x10, 0x00, 0, 0, 0, 0])
@@ -32,11 +42,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_bus(p)
     add_json(p)
     p.add_argument(
-        "--listen", type=finite_float, default=1.0, metavar="S", help="collect heartbeats and answers, s (default 1)"
+        "--listen",
+        type=finite_float,
+        default=1.0,
+        metavar="S",
+        help="collect heartbeats and answers, s (default 1)",
     )
-    p.add_argument(
-        "--timeout", type=finite_float, metavar="S", help="each SDO read, s (default gateway.sdo_timeout_s)"
-    )
+    add_timeout(p)
     p.set_defaults(func=run)
 
 

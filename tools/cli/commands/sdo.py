@@ -9,14 +9,18 @@ from __future__ import annotations
 
 import argparse
 
-from ..common import CliError, add_bus, add_config, add_json, bus_config_of, emit, finite_float, subcommand
-from ..nodes import Session, axis_of, in_units, node_label, parse_value, resolve_node, resolve_object, var_name
-
-
-def add_timeout(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--timeout", type=finite_float, metavar="S", help="wait this long for each answer, s (default gateway.sdo_timeout_s)"
-    )
+from ..common import CliError, add_bus, add_config, add_json, bus_config_of, emit, subcommand
+from ..nodes import (
+    Session,
+    add_timeout,
+    axis_of,
+    in_units,
+    node_label,
+    parse_value,
+    resolve_node,
+    resolve_object,
+    var_name,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -57,7 +61,9 @@ def run(args: argparse.Namespace) -> int:
     cfg = bus_config_of(args)
     node = resolve_node(cfg, args.node)
     if (args.action == "write") != (args.value is not None):
-        raise CliError("sdo write takes NODE INDEX[:SUB] VALUE" if args.value is None else "sdo read takes no VALUE")
+        raise CliError(
+            "sdo write takes NODE INDEX[:SUB] VALUE" if args.value is None else "sdo read takes no VALUE"
+        )
     with Session(cfg, args.timeout or cfg.gateway.sdo_timeout_s) as session:
         var = resolve_object(session.od, args.object)
         what = f"{node_label(cfg, node)} 0x{var.index:04X}:{var.subindex:02X} {var.name}"
