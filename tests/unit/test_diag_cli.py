@@ -26,9 +26,11 @@ SUBCOMMANDS = ("scan", "sdo", "nmt", "drive", "record", "replay", "busload", "pl
 @pytest.fixture(scope="module")
 def drives():
     cfg = load_config(overrides={"can": {"channel": CHANNEL}})
-    drives = DriveSet(cfg, can.Bus(interface="virtual", channel=CHANNEL)).start()
+    bus = can.Bus(interface="virtual", channel=CHANNEL)
+    drives = DriveSet(cfg, bus).start()
     yield drives
     drives.stop()
+    bus.shutdown()
 
 
 def run_json(capsys, *argv) -> dict:
