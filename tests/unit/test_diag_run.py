@@ -79,7 +79,7 @@ def test_busload_measures_the_gateways_cycle(cell, capsys):
 def record(cell):
     """The run record after a move and a drive fault."""
     _cfg, drives, gw = cell
-    gw.move(np.asarray(gw.motion.current_pose()) + [10.0, 3.0, 2.0, 0.1, 0.3])
+    gw.move(np.asarray(gw.motion.current_pose()) + np.array([10.0, 3.0, 2.0, 0.1, 0.3]))
     gw.wait_idle(30.0)
     assert drives.control("fault 3 0x5441").startswith("ok")
     deadline = time.monotonic() + 5.0
