@@ -10,9 +10,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections.abc import Iterator
 
-from ..common import add_bus, add_config, add_json, bus_config_of, integer, subcommand
+from ..common import CliError, add_bus, add_config, add_json, bus_config_of, finite_float, integer, subcommand
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,6 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--file", metavar="LOG", help="a log file instead of the live bus (candump -L, .asc, .blf, .trc)"
     )
     p.add_argument("--count", type=integer, metavar="N", help="stop after N frames")
+    p.add_argument("--seconds", type=finite_float, metavar="S", help="live bus: stop after S seconds")
     p.add_argument(
         "--layout",
         choices=("config", "eds"),
@@ -38,13 +40,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def live(cfg) -> Iterator[tuple[float, str, int, bytes]]:
+def live(cfg, seconds: float | None = None) -> Iterator[tuple[float, str, int, bytes]]:
     from gateway.canbus import open_bus
 
     bus = open_bus(cfg.can)
+    end = time.monotonic() + seconds if seconds is not None else float("inf")
     try:
-        while True:
-            msg = bus.recv(1.0)
+        while (left := end - time.monotonic()) > 0:
+            msg = bus.recv(min(left, 1.0))
             if msg is not None and not msg.is_error_frame:
                 yield msg.timestamp, cfg.can.channel, msg.arbitration_id, bytes(msg.data)
     finally:
@@ -68,9 +71,11 @@ def text(t: float, iface: str, can_id: int, d: dict) -> str:
 def run(args: argparse.Namespace) -> int:
     from gateway.master.decode import Decoder, read_log
 
+    if args.seconds is not None and args.seconds <= 0:
+        raise CliError(f"--seconds must be > 0, not {args.seconds:g}")
     cfg = bus_config_of(args)
     decoder = Decoder(cfg, args.layout)
-    frames = read_log(args.file) if args.file else live(cfg)
+    frames = read_log(args.file) if args.file else live(cfg, args.seconds)
     try:
         for n, (t, iface, can_id, data) in enumerate(frames, start=1):
             d = decoder.decode(can_id, data)

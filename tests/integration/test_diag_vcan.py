@@ -1,0 +1,170 @@
+"""The diagnostics subcommands on a real vcan0 (inside UML), with can-utils as the independent peer.
+
+cansend puts frames on the bus that `cellgate candump` must decode live; can-utils' candump
+records what the drives send and `cellgate candump --file` must decode it as it did live; a log
+written by `cellgate record` is replayed by canplayer and decoded again. scan, sdo, nmt and drive
+run against one `cellgate drives` process shared by the module (short timeouts: the whole file is
+meant to stay well under 90 s inside UML). The subcommands run in this process (`main()`), one
+at a time, so their stdout is the test's.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import threading
+import time
+
+import pytest
+
+from tools.cli.main import main
+
+from .harness import Candump, DrivesProcess
+
+pytestmark = pytest.mark.vcan
+
+BUS = ["--bus", "socketcan:vcan0"]
+NODES = [1, 2, 3, 4, 5]
+# frames no node answers: an SDO request to absent node 9, an EMCY and a TPDO of absent node 9
+FOREIGN = [("609", "4000100000000000"), ("089", "1186110000000000"), ("189", "3716001000000000")]
+
+
+@pytest.fixture(scope="module")
+def drives(tmp_path_factory):
+    proc = DrivesProcess([], log=tmp_path_factory.mktemp("drives") / "drives.err").start()
+    yield proc
+    proc.stop()
+
+
+def cli_json(capsys, *argv) -> dict:
+    assert main([*argv, *BUS, "--json"]) == 0, capsys.readouterr().err
+    return json.loads(capsys.readouterr().out)
+
+
+def cansend(can_id: str, data: str) -> None:
+    subprocess.run(["cansend", "vcan0", f"{can_id}#{data}"], check=True, timeout=10)
+
+
+class LiveDecode(threading.Thread):
+    """`cellgate candump --json --seconds S` on vcan0 in a thread; its lines are the test's stdout."""
+
+    def __init__(self, capsys, seconds: float, *extra: str):
+        super().__init__(daemon=True)
+        self.capsys, self.argv = capsys, ["candump", *BUS, "--json", "--seconds", str(seconds), *extra]
+        self.rc = None
+
+    def run(self) -> None:
+        self.rc = main(self.argv)
+
+    def frames(self) -> list[dict]:
+        self.join(30)
+        assert self.rc == 0
+        return [json.loads(line) for line in self.capsys.readouterr().out.splitlines()]
+
+
+def _content(frames: list[dict]) -> list[dict]:
+    return [{k: v for k, v in f.items() if k not in ("t", "iface")} for f in frames]
+
+
+def test_cansend_frames_are_decoded_live(drives, capsys):
+    live = LiveDecode(capsys, 2.5)
+    live.start()
+    time.sleep(1.0)  # it has opened vcan0
+    cansend("000", "0203")  # NMT stop node 3
+    cansend("000", "0103")  # NMT start node 3
+    cansend("603", "4000100000000000")  # SDO upload of 0x1000 from node 3: the drive answers
+    for can_id, data in FOREIGN:
+        cansend(can_id, data)
+    frames = live.frames()
+    mine = [f for f in frames if f["id"] in (0x000, 0x603, 0x583, 0x609, 0x089, 0x189)]
+    assert mine[:2] == [
+        {**mine[0], "type": "NMT", "command": "stop", "target": 3},
+        {**mine[1], "type": "NMT", "command": "start", "target": 3},
+    ]
+    request, response = (next(f for f in mine if f["id"] == i) for i in (0x603, 0x583))
+    assert request["type"] == "SDO request" and request["object"] == "0x1000:00 Device type"
+    assert response["service"] == "initiate upload" and response["value"] == 0x00020192
+    emcy = next(f for f in mine if f["id"] == 0x089)
+    assert (emcy["code"], emcy["meaning"], emcy["register"]) == ("0x8611", "following error", "0x11")
+    tpdo = next(f for f in mine if f["id"] == 0x189)
+    assert tpdo["fields"] == {"Statusword": 0x1637, "Position actual value": 4096}
+    states = [f["state"] for f in frames if f["id"] == 0x703]
+    assert "STOPPED" in states and states[-1] == "OPERATIONAL"  # the drive obeyed the NMT frames
+
+
+def test_a_candump_log_decodes_from_the_file_as_it_did_live(drives, tmp_path, capsys):
+    dump = Candump(tmp_path / "candump.log").start()
+    live = LiveDecode(capsys, 2.0)
+    live.start()
+    time.sleep(0.8)
+    for node in NODES:  # SDO traffic among the heartbeats: requests and the drives' answers
+        cansend(f"6{node:02X}", "4041600000000000")
+    frames = live.frames()
+    dump.stop()
+    assert main(["candump", "--file", str(dump.path), "--json"]) == 0
+    from_file = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert sum(f["type"] == "SDO response" for f in frames) == 5
+    # the file holds more (it ran longer): align on the first live frame, by content and time (the
+    # kernel stamps a frame once for every socket that receives it)
+    first, t0 = _content(frames)[0], frames[0]["t"]
+    start = min(
+        (i for i, f in enumerate(_content(from_file)) if f == first),
+        key=lambda i: abs(from_file[i]["t"] - t0),
+    )
+    assert _content(from_file)[start : start + len(frames)] == _content(frames)
+    assert [f["iface"] for f in from_file] == ["vcan0"] * len(from_file)
+
+
+def test_a_cellgate_record_log_is_replayed_by_canplayer_and_decoded_again(drives, tmp_path, capsys):
+    log = tmp_path / "recorded.log"
+    rec = threading.Thread(target=main, args=(["record", "--out", str(log), "--seconds", "2.0", *BUS],))
+    rec.start()
+    time.sleep(0.8)
+    for can_id, data in FOREIGN:
+        cansend(can_id, data)
+    rec.join(30)
+    capsys.readouterr()
+    assert main(["candump", "--file", str(log), "--json"]) == 0
+    recorded = [f for f in map(json.loads, capsys.readouterr().out.splitlines()) if f.get("node") == 9]
+    assert [f["id"] for f in recorded] == [0x609, 0x089, 0x189]
+    live = LiveDecode(capsys, 4.0)
+    live.start()
+    time.sleep(0.8)
+    subprocess.run(["canplayer", "-I", str(log)], check=True, timeout=20)
+    replayed = [f for f in live.frames() if f.get("node") == 9]
+    assert _content(replayed) == _content(recorded)
+
+
+def test_scan_finds_every_node_and_sdo_read_gives_the_cia402_device_type(drives, capsys):
+    scan = cli_json(capsys, "scan", "--listen", "0.6", "--timeout", "2")
+    assert [n["id"] for n in scan["nodes"]] == NODES
+    assert all(
+        n["device_type"] == 0x00020192 and n["name"] == "cellgate simulated servo" for n in scan["nodes"]
+    )
+    out = cli_json(capsys, "sdo", "read", "2", "0x1000", "--timeout", "2")
+    assert (out["value"], out["meaning"]) == (0x00020192, "CiA 402 drive (servo drive)")
+
+
+def test_nmt_stop_stops_a_node_and_start_brings_it_back(drives, tmp_path, capsys):
+    dump = Candump(tmp_path / "nmt.log").start()
+    stop = cli_json(capsys, "nmt", "stop", "2", "--timeout", "2")
+    assert stop["nodes"][0]["state"] == "STOPPED"
+    mark = time.monotonic()
+    start = cli_json(capsys, "nmt", "start", "2", "--timeout", "2")
+    assert start["nodes"][0]["state"] == "OPERATIONAL"
+    time.sleep(max(0.0, 0.25 - (time.monotonic() - mark)))
+    dump.stop()
+    states = [f.data[0] for f in dump.frames() if f.can_id == 0x702]  # can-utils' view
+    assert 0x04 in states and states[-1] == 0x05 and states.index(0x04) < len(states) - 1
+    cli_json(capsys, "nmt", "preop", "all", "--timeout", "2")
+
+
+def test_sdo_write_changes_an_object_that_a_read_shows(drives, capsys):
+    before = cli_json(capsys, "sdo", "read", "B2", "0x6065", "--timeout", "2")["value"]
+    assert main(["sdo", "write", "B2", "0x6065", str(before + 17), *BUS, "--timeout", "2"]) == 0
+    capsys.readouterr()
+    assert cli_json(capsys, "sdo", "read", "4", "0x6065", "--timeout", "2")["value"] == before + 17
+    status = json.loads(drives.control("status 4"))  # the drive process itself
+    assert status["node_id"] == 4
+    out = cli_json(capsys, "drive", "B2", "--timeout", "2")
+    assert out["state"] == "SWITCH ON DISABLED" and out["nmt"] == "PRE-OPERATIONAL"
