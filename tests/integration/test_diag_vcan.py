@@ -11,6 +11,8 @@ at a time, so their stdout is the test's.
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import threading
 import time
@@ -45,21 +47,34 @@ def cansend(can_id: str, data: str) -> None:
     subprocess.run(["cansend", "vcan0", f"{can_id}#{data}"], check=True, timeout=10)
 
 
-class LiveDecode(threading.Thread):
-    """`cellgate candump --json --seconds S` on vcan0 in a thread; its lines are the test's stdout."""
+def while_running(argv: list[str], actions) -> int:
+    """`main(argv)` (a live candump or a record) in this thread while `actions` run in another, then
+    SIGINT stops it cleanly. The actions start once the subcommand has installed its SIGINT handler,
+    which it does right after opening vcan0 (imports alone take seconds inside UML); a process start
+    there takes 0.1 to 1 s, so no fixed window would fit the cansends. --seconds bounds a hung run."""
+    default = signal.getsignal(signal.SIGINT)
 
-    def __init__(self, capsys, seconds: float, *extra: str):
-        super().__init__(daemon=True)
-        self.capsys, self.argv = capsys, ["candump", *BUS, "--json", "--seconds", str(seconds), *extra]
-        self.rc = None
+    def act() -> None:
+        deadline = time.monotonic() + 60
+        while signal.getsignal(signal.SIGINT) is default and time.monotonic() < deadline:
+            time.sleep(0.02)
+        try:
+            actions()
+        finally:
+            time.sleep(0.3)  # the last answers are in
+            if signal.getsignal(signal.SIGINT) is not default:  # never interrupt pytest itself
+                os.kill(os.getpid(), signal.SIGINT)
 
-    def run(self) -> None:
-        self.rc = main(self.argv)
+    sender = threading.Thread(target=act, daemon=True)
+    sender.start()
+    rc = main([*argv, *BUS, "--seconds", "60"])
+    sender.join(10)
+    return rc
 
-    def frames(self) -> list[dict]:
-        self.join(30)
-        assert self.rc == 0
-        return [json.loads(line) for line in self.capsys.readouterr().out.splitlines()]
+
+def live_frames(capsys, actions) -> list[dict]:
+    assert while_running(["candump", "--json"], actions) == 0
+    return [json.loads(line) for line in capsys.readouterr().out.splitlines()]
 
 
 def _content(frames: list[dict]) -> list[dict]:
@@ -67,15 +82,14 @@ def _content(frames: list[dict]) -> list[dict]:
 
 
 def test_cansend_frames_are_decoded_live(drives, capsys):
-    live = LiveDecode(capsys, 2.5)
-    live.start()
-    time.sleep(1.0)  # it has opened vcan0
-    cansend("000", "0203")  # NMT stop node 3
-    cansend("000", "0103")  # NMT start node 3
-    cansend("603", "4000100000000000")  # SDO upload of 0x1000 from node 3: the drive answers
-    for can_id, data in FOREIGN:
-        cansend(can_id, data)
-    frames = live.frames()
+    def send() -> None:
+        cansend("000", "0203")  # NMT stop node 3
+        cansend("000", "0103")  # NMT start node 3
+        cansend("603", "4000100000000000")  # SDO upload of 0x1000 from node 3: the drive answers
+        for can_id, data in FOREIGN:
+            cansend(can_id, data)
+
+    frames = live_frames(capsys, send)
     mine = [f for f in frames if f["id"] in (0x000, 0x603, 0x583, 0x609, 0x089, 0x189)]
     assert mine[:2] == [
         {**mine[0], "type": "NMT", "command": "stop", "target": 3},
@@ -94,12 +108,13 @@ def test_cansend_frames_are_decoded_live(drives, capsys):
 
 def test_a_candump_log_decodes_from_the_file_as_it_did_live(drives, tmp_path, capsys):
     dump = Candump(tmp_path / "candump.log").start()
-    live = LiveDecode(capsys, 2.0)
-    live.start()
-    time.sleep(0.8)
-    for node in NODES:  # SDO traffic among the heartbeats: requests and the drives' answers
-        cansend(f"6{node:02X}", "4041600000000000")
-    frames = live.frames()
+
+    def send() -> None:
+        for node in NODES:  # SDO traffic among the heartbeats: requests and the drives' answers
+            cansend(f"6{node:02X}", "4041600000000000")
+
+    frames = live_frames(capsys, send)
+    time.sleep(0.2)
     dump.stop()
     assert main(["candump", "--file", str(dump.path), "--json"]) == 0
     from_file = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
@@ -117,21 +132,15 @@ def test_a_candump_log_decodes_from_the_file_as_it_did_live(drives, tmp_path, ca
 
 def test_a_cellgate_record_log_is_replayed_by_canplayer_and_decoded_again(drives, tmp_path, capsys):
     log = tmp_path / "recorded.log"
-    rec = threading.Thread(target=main, args=(["record", "--out", str(log), "--seconds", "2.0", *BUS],))
-    rec.start()
-    time.sleep(0.8)
-    for can_id, data in FOREIGN:
-        cansend(can_id, data)
-    rec.join(30)
+    assert while_running(["record", "--out", str(log)], lambda: [cansend(*frame) for frame in FOREIGN]) == 0
     capsys.readouterr()
     assert main(["candump", "--file", str(log), "--json"]) == 0
     recorded = [f for f in map(json.loads, capsys.readouterr().out.splitlines()) if f.get("node") == 9]
     assert [f["id"] for f in recorded] == [0x609, 0x089, 0x189]
-    live = LiveDecode(capsys, 4.0)
-    live.start()
-    time.sleep(0.8)
-    subprocess.run(["canplayer", "-I", str(log)], check=True, timeout=20)
-    replayed = [f for f in live.frames() if f.get("node") == 9]
+    frames = live_frames(
+        capsys, lambda: subprocess.run(["canplayer", "-I", str(log)], check=True, timeout=30)
+    )
+    replayed = [f for f in frames if f.get("node") == 9]
     assert _content(replayed) == _content(recorded)
 
 
@@ -153,8 +162,8 @@ def test_nmt_stop_stops_a_node_and_start_brings_it_back(drives, tmp_path, capsys
     start = cli_json(capsys, "nmt", "start", "2", "--timeout", "2")
     assert start["nodes"][0]["state"] == "OPERATIONAL"
     time.sleep(max(0.0, 0.25 - (time.monotonic() - mark)))
-    dump.stop()
     states = [f.data[0] for f in dump.frames() if f.can_id == 0x702]  # can-utils' view
+    dump.stop()
     assert 0x04 in states and states[-1] == 0x05 and states.index(0x04) < len(states) - 1
     cli_json(capsys, "nmt", "preop", "all", "--timeout", "2")
 

@@ -13,7 +13,17 @@ import sys
 import time
 from collections.abc import Iterator
 
-from ..common import CliError, add_bus, add_config, add_json, bus_config_of, finite_float, integer, subcommand
+from ..common import (
+    CliError,
+    add_bus,
+    add_config,
+    add_json,
+    bus_config_of,
+    finite_float,
+    integer,
+    stop_on_signals,
+    subcommand,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -46,10 +56,11 @@ def live(cfg, seconds: float | None = None) -> Iterator[tuple[float, str, int, b
     bus = open_bus(cfg.can)
     end = time.monotonic() + seconds if seconds is not None else float("inf")
     try:
-        while (left := end - time.monotonic()) > 0:
-            msg = bus.recv(min(left, 1.0))
-            if msg is not None and not msg.is_error_frame:
-                yield msg.timestamp, cfg.can.channel, msg.arbitration_id, bytes(msg.data)
+        with stop_on_signals() as stop:
+            while (left := end - time.monotonic()) > 0 and not stop.is_set():
+                msg = bus.recv(min(left, 0.2))
+                if msg is not None and not msg.is_error_frame:
+                    yield msg.timestamp, cfg.can.channel, msg.arbitration_id, bytes(msg.data)
     finally:
         bus.shutdown()
 

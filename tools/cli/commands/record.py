@@ -8,9 +8,7 @@ canplayer and python-can's CanutilsLogReader read, as do `cellgate replay` and
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 import time
 
 from ..common import (
@@ -22,6 +20,7 @@ from ..common import (
     emit,
     finite_float,
     integer,
+    stop_on_signals,
     subcommand,
 )
 
@@ -55,16 +54,15 @@ def run(args: argparse.Namespace) -> int:
     iface = args.iface or cfg.can.channel
     if not iface or any(c.isspace() for c in iface):
         raise CliError(f"--iface: a log's interface name has no spaces, not {iface!r}")
-    stop = threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: stop.set())
     bus = open_bus(cfg.can)
     started = time.monotonic()
     end = started + args.seconds if args.seconds is not None else float("inf")
     frames = 0
     try:
-        with open(args.out, "w", encoding="utf-8", buffering=1) as log:  # line-buffered: a kill loses nothing
+        with (
+            stop_on_signals() as stop,
+            open(args.out, "w", encoding="utf-8", buffering=1) as log,  # line-buffered: a kill loses nothing
+        ):
             while not stop.is_set() and (args.count is None or frames < args.count):
                 left = end - time.monotonic()
                 if left <= 0:
