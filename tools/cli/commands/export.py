@@ -180,5 +180,10 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise CliError(f"--mcap {args.mcap}: {exc.strerror or exc}") from None
     out = {"run": str(record.path), "mcap": str(args.mcap), **counts}
-    emit(out, args.json, lambda d: f"{d['mcap']}: {d['cycles']} cycles, events {d['events']}")
+    emit(out, args.json, _text)
     return 0
+
+
+def _text(d: dict) -> str:
+    events = ", ".join(f"{n} {kind}" for kind, n in d["events"].items()) or "none"
+    return f"{d['mcap']}: {d['cycles']} cycles; events: {events}"

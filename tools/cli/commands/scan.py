@@ -105,6 +105,8 @@ def _describe(session: Session, node: int, answered: bool, dtype: int | None) ->
         "state": session.state(node),
         "sdo": answered,
     }
+    if node == session.cfg.gateway.node_id and not answered:
+        out["name"] = "cellgate gateway (heartbeat producer)"
     if answered:
         od = session.od
         out["name"] = _try(session, node, od[0x1008])

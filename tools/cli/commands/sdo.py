@@ -47,7 +47,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def text(d: dict) -> str:
     where = f"node {d['node']}" + (f" ({d['axis']})" if d.get("axis") else "")
-    line = f"{where} 0x{d['index']:04X}:{d['sub']:02X} {d['name']} = {d['value']}"
+    value = d["value"]
+    shown = f"{value} (0x{value:X})" if isinstance(value, int) and d.get("meaning") else str(value)
+    line = f"{where} 0x{d['index']:04X}:{d['sub']:02X} {d['name']} = {shown}"
     if d.get("unit"):
         line += f" {d['unit']}"
     if "axis_value" in d:
