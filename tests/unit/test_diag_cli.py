@@ -209,6 +209,8 @@ def test_every_subcommand_has_help_with_an_example(capsys):
         (["replay", "/no/such.log"], "No such file or directory"),
         (["replay", "x.log", "--rate", "0"], "--rate must be > 0"),
         (["busload", "--measure", "-2"], "--measure must be > 0 s"),
+        (["candump", "--seconds", "0"], "--seconds must be > 0"),
+        (["candump", "--file", "/no/such.blf"], "/no/such.blf"),
         (["plot", "/no/such/run", "--out", "d"], "/no/such/run: no such run record directory"),
         (["export", "/no/such/run", "--mcap", "f.mcap"], "/no/such/run: no such run record directory"),
     ],
