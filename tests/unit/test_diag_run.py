@@ -158,18 +158,23 @@ def test_plot_and_export_take_fields_they_do_not_know_and_mark_corrections(cfg, 
 
 def test_cycle_messages_use_only_the_fields_a_record_has(cfg, tmp_path):
     from tools.cli.commands.export import CycleMessages
+    from tools.cli.commands.plot import plot_axes
     from tools.cli.runs import Run
 
-    slim = np.zeros(3, dtype=[("t_s", "<f8"), ("state", "u1"), ("ferr", "<f8", (5,)), ("stall_ms", "<f4")])
-    slim["t_s"] = [0.0, 0.002, 0.004]
-    slim["ferr"][:, 4] = [np.nan, 0.5, 0.25]
+    fields = [("t_s", "<f8"), ("state", "u1"), ("ferr", "<f8", (5,)), ("stall_ms", "<f4"), ("held", "u1")]
+    slim = np.zeros(4, dtype=fields)
+    slim["t_s"] = [0.0, 0.002, 0.004, 0.006]
+    slim["ferr"][:, 4] = [np.nan, 0.5, 0.25, 0.0]
+    slim["held"] = [0, 1, 1, 0]
     run = Run(tmp_path, {"axes": list(AXIS_NAMES)}, slim, [])
     messages = CycleMessages(run)
-    assert set(messages.schema()["properties"]) == {"t_s", "stall_ms", "state", "state_index", "axes"}
+    assert set(messages.schema()["properties"]) == {"t_s", "stall_ms", "held", "state", "state_index", "axes"}
     first = messages.message(0)
     assert first["axes"]["C"]["ferr"] is None and first["state"] == "DISABLED"  # NaN is JSON null
     json.dumps(first, allow_nan=False)
-    assert run.marks() == {"correction": [], "fault": []}
+    assert run.marks() == {"correction": [], "fault": [], "held": [0.002]}  # one held run, from its start
+    plot_axes(run, tmp_path)
+    assert (tmp_path / "axes.png").stat().st_size > 10_000
 
 
 @pytest.mark.parametrize(

@@ -93,7 +93,7 @@ class Run:
         return values / self.cpu if name in COUNT_FIELDS else values
 
     def marks(self) -> dict[str, list[float]]:
-        """Cycle times of the corrections taking effect and of the faults."""
+        """Cycle times of the corrections taking effect, of the faults, and of held cycles (if recorded)."""
         t = self.t
         out: dict[str, list[float]] = {"correction": [], "fault": []}
         if self.has("correction") and len(self.rows) > 1:
@@ -108,6 +108,9 @@ class Run:
                 if e.get("kind") == "correction" and (tt := self.event_t_s(e, offset)) is not None
             ]
         out["fault"] = [float(t[i]) for i, s in self.transitions() if s == "FAULT"]
+        if self.has("held"):  # cycles the loop held back (a late or stalled cycle): where each run starts
+            held = np.asarray(self.rows["held"]).astype(bool)
+            out["held"] = [float(t[i]) for i in np.flatnonzero(held & ~np.r_[False, held[:-1]])]
         return out
 
 

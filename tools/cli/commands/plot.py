@@ -3,7 +3,8 @@
 - `path.png`: the target path in X-Z and X-Y of frame A: planned (the record's pose), commanded
   and actual (forward kinematics of the commanded and actual counts).
 - `axes.png`: per axis, command and actual position and the following error over time, with the
-  corrections taking effect (green) and faults (red) marked.
+  corrections taking effect (green), faults (red) and held cycles (orange, where the record has
+  them) marked.
 - `timing.png`: histograms of the SYNC jitter and of the cycle's work time.
 
 RUN is a run record directory, or a directory holding run records (the newest is plotted).
@@ -19,7 +20,7 @@ import numpy as np
 from ..common import CliError, add_config, add_json, config_of, emit, subcommand
 from ..runs import Run, load_run
 
-MARK_COLOURS = {"correction": "tab:green", "fault": "tab:red"}
+MARK_COLOURS = {"correction": "tab:green", "fault": "tab:red", "held": "tab:orange"}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -163,6 +164,7 @@ def run(args: argparse.Namespace) -> int:
         "files": [str(p) for p in written],
         "corrections": len(marks["correction"]),
         "faults": len(marks["fault"]),
+        "held": len(marks.get("held", ())),
     }
     emit(out, args.json, lambda d: "\n".join(d["files"]))
     return 0
