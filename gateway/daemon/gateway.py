@@ -115,6 +115,12 @@ class Gateway:
             self.master.start_kernel_sync(self.cfg.cycle_s)
         self._thread = threading.Thread(target=self.loop.run, kwargs={"realtime": realtime}, name="rt-loop")
         self._thread.start()
+        # the enable sequence reads each drive's statusword from its TPDOs: wait for the first ones
+        self._wait(
+            lambda: self.loop.running and all(lk.feedback_sync > 0 for lk in self.master.links),
+            self.cfg.gateway.boot_timeout_s,
+            "the first position feedback of every drive",
+        )
         self.loop.begin_enabling()
         self.master.enable()
         self._wait(

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import can
 import canopen
 from canopen.profiles.p402 import BaseNode402, State402
+from canopen.sdo.exceptions import SdoError
 
 from gateway.canbus import open_bus
 from gateway.config import AXIS_NAMES, CellConfig
@@ -189,7 +190,7 @@ class Master:
         for link in links if links is not None else self.links:
             try:
                 self._configure_node(link)
-            except (canopen.SdoError, MasterError) as exc:
+            except (SdoError, MasterError) as exc:
                 raise MasterError(f"configure {link.label}: {exc}") from None
 
     def start(self, links: list[AxisLink] | None = None) -> None:

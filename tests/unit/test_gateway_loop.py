@@ -316,3 +316,56 @@ def test_replanned_plan_is_swapped_in_at_its_index_without_a_step(cell):
     assert np.abs(np.diff(x)).max() <= cfg.axes["X"].vmax * cfg.cycle_s  # no step at the swap
     assert abs(loop.current_q()[0] - (Q1[0] + 0.5)) <= loop.end_tol[0]
     assert not loop.offer_replan(old, new_plan, index, [0.0] * 6)  # a stale plan is refused
+
+
+class StallingClock(MonotonicClock):
+    """The wall clock, stalling the loop thread once for `stall_s` when the loop reaches `at_cycle`
+    (as a scheduler or a page fault would), after it wrote that cycle's RPDOs."""
+
+    def __init__(self, loop_cycle, at_cycle: int, stall_s: float):
+        super().__init__(spin_ns=0)
+        self.loop_cycle, self.at_cycle, self.stall_s = loop_cycle, at_cycle, stall_s
+
+    def nap_until(self, t_ns: int) -> None:
+        if self.loop_cycle() == self.at_cycle:
+            time.sleep(self.stall_s)
+        super().nap_until(t_ns)
+
+
+def fast_line(cfg, q0, share: float, seconds: float) -> LinePlan:
+    """Every axis at `share` of its vmax for most of `seconds` (cosine ramps of 1 s at both ends)."""
+    vmax = np.array([cfg.axes[n].vmax for n in AXIS_NAMES])
+    dt = cfg.cycle_s
+    t = np.arange(0.0, seconds + dt / 2, dt)
+    ramp = 1.0
+    v = np.minimum(1.0, np.minimum(t, seconds - t) / ramp)
+    v = share * vmax * (0.5 - 0.5 * np.cos(np.pi * v))[:, None]
+    q = np.asarray(q0) + np.cumsum(v * dt, axis=0) - v[0] * dt
+    q[:, 4] = np.asarray(q0)[4] - (q[:, 4] - q0[4])  # C towards its negative side stays inside +-20 deg
+    return LinePlan(dt, q, PosePlatform.from_config(cfg).forward(q))
+
+
+@pytest.mark.parametrize("cycles", [0.0, 1.5, 5.0])
+def test_a_stalled_loop_at_09_vmax_never_faults_a_drive(cell, cycles):
+    # Only the drives' step check is under test (their default 1.5 vmax, EMCY 0x8400): on a loaded
+    # test machine the in-process drives answer TPDOs tens of cycles late at times, which the
+    # gateway's following-error and stall supervision would rightly call a fault.
+    axes = {n: {"following_error_window": 50 * a.following_error_window} for n, a in load_config().axes.items()}
+    cfg, drives, gw = cell(
+        drives={"sync_loss_periods": 500, "step_tolerance": 1.5},
+        gateway={"feedback_loss_cycles": 1000, "stall_limit_ms": 2000.0, "overrun_limit": 1000, "heartbeat_timeout_ms": 3000.0},
+        axes=axes,
+    )
+    loop = gw.loop
+    at = loop.cycle + 750  # at full speed
+    loop.clock = StallingClock(lambda: loop.cycle, at, cycles * cfg.cycle_s)
+    plan = fast_line(cfg, loop.current_q(), 0.9, 3.0)
+    loop.start_job(Job("fast", [plan], id=1))
+    wait_for(lambda: loop.state in ("IDLE", "FAULT"), loop=loop)
+    assert loop.fault is None and loop.job.state == "completed"
+    assert all(link.state == "OPERATION ENABLED" for link in gw.master.links)
+    gw.record.flush()
+    _, rows, _ = read_record(gw.record.path)
+    # the record shows the stall: a SYNC that late, or cycle slots skipped
+    late_ms = rows["jitter_us"].max() / 1e3 + 1e3 * (np.diff(rows["t_s"]).max() - cfg.cycle_s)
+    assert late_ms >= 0.8 * cycles * cfg.cycle_ms, late_ms

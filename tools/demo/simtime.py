@@ -13,6 +13,10 @@ Every cycle, in the loop's thread (SteppedClock.on_tick, right before the cycle'
   machine's, so the outcome does not depend on how busy the machine is;
 - the Corrector's tick runs every TICK_S of simulated time (the final alignment's steps).
 
+The camera renders and the vision service measures a centred window of the sensor that holds the
+target over the whole path (`sensor_window`): the same camera, seven times fewer pixels than the
+full frame (the rest of a simulated frame is background).
+
 Wall-clock supervision (heartbeat ages, the drives' SYNC-loss watchdog) is meaningless in simulated
 time, where a cycle that renders a frame takes 0.1 s of wall time and none of simulated time: those
 windows are opened wide; everything the loop decides on its own clock runs as in the daemon.
@@ -52,10 +56,24 @@ CAMERA_RATE_HZ = 2.0
 """The simulated camera's frame rate (a real one gives 10-30 Hz; each simulated frame costs ~0.25 s of rendering and measuring here)."""
 
 
+def sensor_window(base: CellConfig) -> dict:
+    """The camera section for a centred window of the sensor that holds the target at the path's
+    nearest range (plus the calibration errors' offsets): the same pinhole, the same pixels where
+    the target is, a fraction of the pixels to render and measure."""
+    cam = base.camera
+    nearest = cam.distance_mm - float(max(row[0] for row in load_path(base)))
+    radius = max(base.target.ring_edges_mm) * max(cam.fx, cam.fy) / max(nearest, 100.0)
+    half = int(np.ceil((1.5 * radius + 64) / 32) * 32)
+    w, h = min(cam.width, 2 * half), min(cam.height, 2 * half)
+    x0, y0 = round(cam.cx + 0.5 - w / 2), round(cam.cy + 0.5 - h / 2)
+    return {"width": w, "height": h, "cx": cam.cx - x0, "cy": cam.cy - y0}
+
+
 def sim_config(base: CellConfig, workdir: Path, seed: int) -> CellConfig:
     """The base cell for a simulated-time run: a private virtual channel, the record in workdir,
-    wall-clock windows opened (see the module docstring)."""
+    wall-clock windows opened (see the module docstring), the camera's sensor window."""
     data = base.model_dump(mode="json")
+    data["camera"].update(sensor_window(base))
     for section, key in (("trajectory", "path"), ("drives", "eds"), ("laser", "calibration")):
         if data[section].get(key):
             data[section][key] = str(base.resolve(data[section][key]))
@@ -188,7 +206,7 @@ def _wait_end(gw: Gateway, cfg: CellConfig, timeout_s: float, log) -> dict:
                 if status["state"] == "IDLE":
                     return status
         progress = (job or {}).get("progress") or 0.0
-        if job and progress - last >= 0.1:
+        if job and abs(progress - last) >= 0.1:
             last = progress
             c = status["corrections"]
             log(f"  phase {job['phase'] + 1}/{job['phases']} {100 * progress:5.1f}%  corrections {c.get('applied', 0)}")

@@ -1,0 +1,120 @@
+"""The default job at its real speeds on vcan0 (inside UML), with the loop stalled on purpose.
+
+`cellgate drives`, `cellgate run` and `cellgate job start --wait` as separate processes, the
+default cell at an 8 ms cycle with the kernel-timed SYNC (socketcan BCM) and the simulator's
+default step tolerance (1.5 vmax): a drive faults with EMCY 0x8400 the first time it latches two
+cycles of motion at once. While the path streams, the daemon is stopped (SIGSTOP) for 1.5 and for
+5 cycles; the kernel keeps sending SYNC meanwhile, so the RPDOs of those cycles straddle SYNCs.
+The job must complete without a fault, and the record must show the held cycles.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import yaml
+
+from gateway.config import AXIS_NAMES, PROJECT_CONFIG_DIR, load_config
+from gateway.record import latest_record, read_record
+
+from .harness import REPO, DrivesProcess
+
+pytestmark = pytest.mark.vcan
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def default_cell(tmp_path):
+    """(config path, daemon process): the default cell at 8 ms on vcan0, daemon ready."""
+    data = yaml.safe_load((PROJECT_CONFIG_DIR / "cell.yaml").read_text())
+    data["cycle_ms"] = 8.0
+    data["can"] = {"interface": "socketcan", "channel": "vcan0", "bitrate": 1000000}
+    data["zenoh"]["endpoint"] = f"tcp/127.0.0.1:{_free_port()}"
+    (tmp_path / "zenoh.json5").write_text("{transport: {shared_memory: {enabled: false}}}\n")
+    data["zenoh"]["config_file"] = str(tmp_path / "zenoh.json5")  # UML has no POSIX shared memory
+    data["trajectory"]["path"] = str(PROJECT_CONFIG_DIR / "standard_path.csv")
+    data["drives"] = {"eds": str(PROJECT_CONFIG_DIR / "drive.eds")}
+    # boot and SDO timeouts only: every motion window and speed stays the default cell's
+    data["gateway"] = {
+        "record_dir": str(tmp_path / "runs"),
+        "boot_timeout_s": 30.0,
+        "sdo_timeout_s": 2.0,
+        "enable_timeout_s": 3.0,
+        "rt_priority": 50,
+    }
+    cfg_path = tmp_path / "cell.yaml"
+    cfg_path.write_text(yaml.safe_dump(data))
+    drives = DrivesProcess([], log=tmp_path / "drives.err", config=str(cfg_path)).start()
+    log = (tmp_path / "daemon.err").open("w+")
+    daemon = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli.main", "run", "--config", str(cfg_path)], cwd=REPO, stderr=log
+    )
+    deadline = time.monotonic() + 120
+    while '"msg": "ready"' not in (tmp_path / "daemon.err").read_text():
+        assert daemon.poll() is None, (tmp_path / "daemon.err").read_text()[-3000:]
+        assert time.monotonic() < deadline, "daemon not ready"
+        time.sleep(0.2)
+    yield cfg_path, daemon
+    daemon.terminate()
+    try:
+        daemon.wait(timeout=30)
+    finally:
+        if daemon.poll() is None:
+            daemon.kill()
+        drives.stop()
+        log.close()
+
+
+def _stall(pid: int, seconds: float) -> None:
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(seconds)
+    os.kill(pid, signal.SIGCONT)
+
+
+def test_default_job_completes_at_8ms_through_stalls_of_1_5_and_5_cycles(default_cell):
+    cfg_path, daemon = default_cell
+    cfg = load_config(cfg_path)
+
+    def stalls() -> None:
+        time.sleep(25.0)  # on the path, every axis moving
+        _stall(daemon.pid, 1.5 * cfg.cycle_s)
+        time.sleep(5.0)
+        _stall(daemon.pid, 5 * cfg.cycle_s)
+
+    staller = threading.Thread(target=stalls)
+    staller.start()
+    out = subprocess.run(
+        [sys.executable, "-m", "tools.cli.main", "job", "start", "--wait", "--json", "--config", str(cfg_path)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=400,
+    )
+    staller.join()
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert json.loads(out.stdout)["final"]["state"] == "completed"
+
+    time.sleep(1.0)  # the record's writer flushes every 0.2 s
+    _, rows, events = read_record(latest_record(cfg.resolve(cfg.gateway.record_dir)))
+    faults = [e for e in events if e.get("kind") == "state" and e.get("new") == "FAULT"]
+    assert not faults, faults
+    assert rows["held"].sum() >= 1, "the stalls left no held cycle in the record"
+    # no target step beyond what the axis can do in one SYNC period (the drives' 0x8400 check)
+    cpu = np.array([cfg.axes[n].counts_per_unit for n in AXIS_NAMES])
+    vmax = np.array([cfg.axes[n].vmax for n in AXIS_NAMES])
+    step = np.abs(np.diff(rows["cmd"], axis=0)) / cpu
+    assert (step <= vmax * cfg.cycle_s * 1.01 + 2 / cpu).all(), step.max(axis=0) / (vmax * cfg.cycle_s)
