@@ -184,6 +184,8 @@ class RtLoop:
         self.state = S.DISABLED
         self.fault: Fault | None = None
         self.job: Job | None = None
+        self.last_job: Job | None = None
+        """The newest job, kept for the status while moves follow it (a final alignment, a jog)."""
         self.playback: Playback | None = None
         self.pending: tuple | None = None
         """(new Playback, index in the old plan, old Playback, correction) waiting for its cycle."""
@@ -468,7 +470,7 @@ class RtLoop:
             enabled=tuple(self.enabled),
             pose=tuple(self.pose),
             correction=tuple(self.correction),
-            job=self.job,
+            job=self.job or self.last_job,
             playback=pb,
             u=pb.u if pb is not None else 0.0,
             pending=self.pending is not None,
@@ -644,7 +646,7 @@ class RtLoop:
 
         def start() -> None:
             self.require("start a job", S.IDLE)
-            self.job = job
+            self.job = self.last_job = job
             self.playback = job.playbacks[0]
             self._settle_cycles = 0
             self._set_state(S.RUNNING, job=job.name)

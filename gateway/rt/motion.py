@@ -26,6 +26,7 @@ class Playback:
         self.name = name
         self.q = np.asarray(plan.q, dtype=float).tolist()
         self.pose = np.asarray(plan.pose, dtype=float).tolist()
+        self._progress = np.asarray(getattr(plan, "progress", np.linspace(0.0, 1.0, len(self.q))), float).tolist()
         self.n = len(self.q)
         self.step = cycle_s / float(plan.dt)
         self.u = float(start_index)
@@ -46,7 +47,8 @@ class Playback:
 
     @property
     def progress(self) -> float:
-        return self.u / (self.n - 1) if self.n > 1 else 1.0
+        """Share of the path done (the plan's own progress: a replanned rest keeps counting on)."""
+        return self._progress[min(int(self.u), self.n - 1)]
 
     def ramp_to(self, rate: float, cycles: int) -> None:
         """Ramp the playback rate from its current value to `rate` over `cycles` cycles."""

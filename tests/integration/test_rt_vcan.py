@@ -98,7 +98,8 @@ def test_default_job_completes_at_8ms_through_stalls_of_1_5_and_5_cycles(default
     staller = threading.Thread(target=stalls)
     staller.start()
     out = subprocess.run(
-        [sys.executable, "-m", "tools.cli.main", "job", "start", "--wait", "--json", "--config", str(cfg_path)],
+        [sys.executable, "-m", "tools.cli.main", "job", "start", "--wait", "--json"]
+        + ["--config", str(cfg_path)],
         cwd=REPO,
         capture_output=True,
         text=True,

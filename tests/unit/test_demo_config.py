@@ -19,3 +19,14 @@ def test_demo_config_bus_follows_where_the_drives_run(tmp_path):
         for name, axis in cfg.axes.items():
             assert axis.following_error_window == 3 * base.axes[name].following_error_window
         assert cfg.drives.sync_loss_periods >= 50 and cfg.gateway.feedback_loss_cycles >= 50
+
+
+def test_demo_error_options_default_to_the_plant_calibration_error():
+    import argparse
+
+    from drives.plant import CalibrationError
+    from tools.demo import error_args, error_of
+
+    p = argparse.ArgumentParser()
+    error_args(p)
+    assert error_of(p.parse_args([])) == CalibrationError()

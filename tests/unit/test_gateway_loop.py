@@ -350,11 +350,14 @@ def test_a_stalled_loop_at_09_vmax_never_faults_a_drive(cell, cycles):
     # Only the drives' step check is under test (their default 1.5 vmax, EMCY 0x8400): on a loaded
     # test machine the in-process drives answer TPDOs tens of cycles late at times, which the
     # gateway's following-error and stall supervision would rightly call a fault.
-    axes = {n: {"following_error_window": 50 * a.following_error_window} for n, a in load_config().axes.items()}
-    cfg, drives, gw = cell(
+    wide = {
+        n: {"following_error_window": 50 * a.following_error_window} for n, a in load_config().axes.items()
+    }
+    cfg, _drives, gw = cell(
         drives={"sync_loss_periods": 500, "step_tolerance": 1.5},
-        gateway={"feedback_loss_cycles": 1000, "stall_limit_ms": 2000.0, "overrun_limit": 1000, "heartbeat_timeout_ms": 3000.0},
-        axes=axes,
+        gateway={"feedback_loss_cycles": 1000, "stall_limit_ms": 2000.0, "overrun_limit": 1000}
+        | {"heartbeat_timeout_ms": 3000.0},
+        axes=wide,
     )
     loop = gw.loop
     at = loop.cycle + 750  # at full speed

@@ -18,29 +18,14 @@ import time
 
 import numpy as np
 
-from drives.plant import CalibrationError, CellPlant
+from drives.plant import CellPlant
 from gateway.config import AXIS_NAMES, load_config
 from gateway.messaging import KeySpace, MessageError, decode, open_session
 from gateway.messaging.gateway import GatewayStatus
 from vision.render import Effects
 from vision.sim_camera import CameraSimulator
 
-
-def error_args(parser: argparse.ArgumentParser) -> None:
-    """The calibration-error options shared by the camera feed and `cellgate demo`."""
-    default = CalibrationError()
-    parser.add_argument("--yaw-error", type=float, default=default.yaw_deg, help="nacelle yaw error, deg")
-    parser.add_argument(
-        "--pitch-error", type=float, default=default.pitch_deg, help="nacelle pitch error, deg"
-    )
-    parser.add_argument(
-        "--offset", type=float, nargs=3, default=list(default.offset_mm), metavar=("DX", "DY", "DZ"),
-        help="nacelle position error in frame B, mm",
-    )  # fmt: skip
-
-
-def error_of(args: argparse.Namespace) -> CalibrationError:
-    return CalibrationError(args.yaw_error, args.pitch_error, tuple(args.offset))
+from . import error_args, error_of
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -53,7 +53,8 @@ VISION_LATENCY_S = {"ellipse": 0.10, "lowrank": 0.10, "track": 0.012, "none": 0.
 tracking ~9 ms) plus a few ms of transport."""
 TICK_S = 0.02
 CAMERA_RATE_HZ = 2.0
-"""The simulated camera's frame rate (a real one gives 10-30 Hz; each simulated frame costs ~0.25 s of rendering and measuring here)."""
+"""The simulated camera's frame rate (a real one gives 10-30 Hz; here each simulated frame costs
+tens of ms of rendering and measuring)."""
 
 
 def sensor_window(base: CellConfig) -> dict:
@@ -158,7 +159,9 @@ def run_sim(
             gw.configure()
             gw.activate()
             started = gw.command("start", StartRequest())
-            log(f"{'corrected' if corrected else 'uncorrected'} run (simulated time): job {started['job']} started")
+            log(
+                f"{'corrected' if corrected else 'uncorrected'} run (simulated time): job {started['job']} started"
+            )
             status = _wait_end(gw, cfg, timeout_s, log)
         finally:
             gw.close()
@@ -189,26 +192,36 @@ def run_sim(
 
 
 def _wait_end(gw: Gateway, cfg: CellConfig, timeout_s: float, log) -> dict:
-    """Wait (wall clock) until the job and its final alignment have ended; the last status."""
+    """Wait (wall clock) until the job and its final alignment have ended; the last status.
+
+    It polls the loop's snapshot, not the full status (whose cycle statistics would take the CPU
+    from the simulation)."""
     deadline = time.monotonic() + timeout_s
-    last = -1.0
+    shown = None
     while time.monotonic() < deadline:
-        status = gw.status()
-        job, final = status["job"], status["corrections"].get("final")
-        if job is None or status["fault"]:
-            if status["fault"]:
-                return status
-        elif job["state"] in ("aborted", "faulted"):
-            return status
-        elif job["state"] == "completed":
-            final_pending = cfg.correction.final_align and status["corrections"].get("estimate", {}).get("trusted")
-            if not final_pending or (final and final["state"] in ("done", "failed")):
-                if status["state"] == "IDLE":
-                    return status
-        progress = (job or {}).get("progress") or 0.0
-        if job and abs(progress - last) >= 0.1:
-            last = progress
-            c = status["corrections"]
-            log(f"  phase {job['phase'] + 1}/{job['phases']} {100 * progress:5.1f}%  corrections {c.get('applied', 0)}")
-        time.sleep(0.05)
+        snap, corrections = gw.loop.snapshot_now, gw.corrector.status()
+        if _ended(snap, corrections, cfg):
+            return gw.status()
+        job = snap.job
+        if job is not None:
+            pb = snap.playback
+            progress = pb.progress if pb is not None and snap.job is gw.loop.job else 1.0
+            step = (job.phase, int(10 * progress))
+            if step != shown:
+                shown = step
+                applied = corrections["applied"]
+                log(f"  phase {job.phase + 1}/{len(job.plans)} {100 * progress:5.1f}%  corrections {applied}")
+        time.sleep(0.2)
     raise TimeoutError(f"the simulated job did not end within {timeout_s:g} s of wall time")
+
+
+def _ended(snap, corrections: dict, cfg: CellConfig) -> bool:
+    job = snap.job
+    if snap.fault is not None or (job is not None and job.state in ("aborted", "faulted")):
+        return True
+    if job is None or job.state != "completed" or snap.state != "IDLE":
+        return False
+    final, estimate = corrections.get("final"), corrections.get("estimate") or {}
+    if not (cfg.correction.final_align and estimate.get("trusted")):
+        return True
+    return bool(final) and final["state"] in ("done", "failed")

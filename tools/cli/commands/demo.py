@@ -10,7 +10,7 @@ from ..common import CliError, add_config, add_json, config_of, emit, table
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from tools.demo.camera_feed import error_args
+    from tools.demo import error_args
 
     p = sub.add_parser(
         "demo",
@@ -39,6 +39,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "namespace (process; the demo re-executes itself there), or inside the daemon on the virtual "
         "bus (daemon); auto: process where such a namespace can be made",
     )
+    p.add_argument(
+        "--sim-time",
+        action="store_true",
+        help="run in simulated time: the same daemon code, drives, plant, camera and vision on a stepped "
+        "clock, as fast as the CPU allows, deterministic for a seed",
+    )
+    p.add_argument("--seed", type=int, default=1, help="random seed of the simulated camera (--sim-time)")
     error_args(p)
     p.set_defaults(func=run_demo)
 
@@ -46,11 +53,22 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_demo(args: argparse.Namespace) -> int:
     from gateway.canbus import foreign_interfaces
     from tools import netns
-    from tools.demo.camera_feed import error_of
+    from tools.demo import error_of
     from tools.demo.cell import run_once
 
     cfg = config_of(args)
     error = error_of(args)
+    progress = (lambda msg: print(msg, file=sys.stderr)) if args.json else print
+    if args.sim_time:
+        from tools.demo.simtime import run_sim
+
+        def one(name: str) -> dict:
+            keep = args.keep / name if args.keep else None
+            return run_sim(cfg, error, name == "corrected", seed=args.seed, log=progress, keep=keep)
+
+        return _report(
+            args, error, {n: one(n) for n in ("corrected", "uncorrected") if args.only in (None, n)}
+        )
     if args.drives != "daemon" and foreign_interfaces():  # not in a loopback-only namespace yet
         if netns.available():
             # the same command line again inside; argparse takes the last --drives
@@ -58,7 +76,6 @@ def run_demo(args: argparse.Namespace) -> int:
         if args.drives == "process":
             raise CliError("--drives process: no loopback-only network namespace can be made here")
         args.drives = "daemon"
-    progress = (lambda msg: print(msg, file=sys.stderr)) if args.json else print
     runs = {}
     for name in ("corrected", "uncorrected"):
         if args.only in (None, name):
@@ -70,6 +87,10 @@ def run_demo(args: argparse.Namespace) -> int:
                 drives_process=args.drives != "daemon",
                 keep=args.keep / name if args.keep else None,
             )
+    return _report(args, error, runs)
+
+
+def _report(args: argparse.Namespace, error, runs: dict) -> int:
     out = {**runs, "paused": any(r.pop("paused") for r in runs.values())}
     emit(out, args.json, lambda o: _text(o, error))
     return 0 if all(r["job"] == "completed" for r in runs.values()) else 1
@@ -88,8 +109,16 @@ def _text(out: dict, error) -> str:
         ("missed cycles", "", *(str(out[k]["cycle"]["missed"]) for k in runs)),
         ("job", "", *(str(out[k]["job"]) for k in runs)),
     ]
+    if any(out[k].get("final_alignment") for k in runs):
+        rows.insert(3, ("final alignment", "", *(_final(out[k].get("final_alignment")) for k in runs)))
     head = (
         f"nacelle calibration error: yaw {error.yaw_deg} deg, pitch {error.pitch_deg} deg, "
         f"offset {list(error.offset_mm)} mm; paused: {str(out['paused']).lower()}"
     )
     return head + "\n" + table(rows, ("", "unit", *runs))
+
+
+def _final(final: dict | None) -> str:
+    if not final:
+        return "-"
+    return f"{final['state']}, {final['moves']} move(s), {final['seconds']:.1f} s"
