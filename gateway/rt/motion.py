@@ -26,7 +26,8 @@ class Playback:
         self.name = name
         self.q = np.asarray(plan.q, dtype=float).tolist()
         self.pose = np.asarray(plan.pose, dtype=float).tolist()
-        self._progress = np.asarray(getattr(plan, "progress", np.linspace(0.0, 1.0, len(self.q))), float).tolist()
+        progress = getattr(plan, "progress", None)  # a stand-in plan may have none: the index share
+        self._progress = (np.linspace(0.0, 1.0, self.n) if progress is None else np.asarray(progress)).tolist()
         self.n = len(self.q)
         self.step = cycle_s / float(plan.dt)
         self.u = float(start_index)

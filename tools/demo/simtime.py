@@ -159,9 +159,8 @@ def run_sim(
             gw.configure()
             gw.activate()
             started = gw.command("start", StartRequest())
-            log(
-                f"{'corrected' if corrected else 'uncorrected'} run (simulated time): job {started['job']} started"
-            )
+            kind = "corrected" if corrected else "uncorrected"
+            log(f"{kind} run (simulated time): job {started['job']} started")
             status = _wait_end(gw, cfg, timeout_s, log)
         finally:
             gw.close()
