@@ -99,8 +99,8 @@ def refusal(m: Measurement, now: float, cfg: CellConfig) -> str | None:
 
 
 def observation(m: Measurement, A_p: np.ndarray, cfg: CellConfig) -> Observation:
-    """The estimator's observation of `m`, given the target pose A_p (4x4, frame A) commanded at its
-    stamp; sigma from the measurement, else the range-dependent default model."""
+    """The estimator's observation of `m`, given the target pose A_p (4x4, frame A) the axes had at
+    its stamp; sigma from the measurement, else the range-dependent default model."""
     z = np.array([*m.position_mm, m.pitch_deg, m.yaw_deg], dtype=float)
     sigma = m.sigma if m.sigma is not None else default_sigma(cfg.camera.distance_mm - z[0])
     return Observation(m.stamp, A_p, z, np.asarray(sigma, dtype=float))

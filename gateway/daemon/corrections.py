@@ -8,9 +8,10 @@ calls them from one worker thread (never the cycle) on the wall clock, fed by th
 seeded run is deterministic.
 
 - Every valid pose becomes an observation of the nacelle (gateway.correction.observation), with
-  the target pose the plan commanded at the image's stamp (found in the job's plans by time, or the
-  pose held at rest), and is fused by the job's gateway.estimator.NacelleEstimator; an outlier is
-  refused by its chi-square test and counted.
+  the target pose the axes really had at the image's stamp (from the drives' feedback: the image
+  shows the axes where they were, a following lag behind their targets), and is fused by the
+  job's gateway.estimator.NacelleEstimator; an outlier is refused by its chi-square test and
+  counted.
 - While the job's path streams at full rate and the estimate is trusted, a correction goes out
   whenever the estimate would move the path's end by more than the thresholds: replan from a sample
   `lead_s` ahead of the loop; a newer correction supersedes one still waiting or blending in.
@@ -69,6 +70,8 @@ class Corrector:
         self.lead_s = lead_s
         self.A_T_B = nacelle_transform(self.cfg)
         self.counts: Counter = Counter()
+        self.reasons: Counter = Counter()
+        """Refusals by the reason's first word (invalid, stale, outlier, implausible, ...)."""
         self.last_reason: str | None = None
         self.estimator: NacelleEstimator | None = None
         self.final: dict | None = None
@@ -96,9 +99,9 @@ class Corrector:
                 return self._count("invalid" if why.startswith("invalid") else "rejected", why)
             if self.estimator is None:
                 return self._count("skipped", "no job")
-            A_p, C = self._commanded_at(m.stamp)
+            A_p, C = self._seen_at(m.stamp)
             if A_p is None:
-                return self._count("skipped", "no commanded pose known at the image's stamp")
+                return self._count("skipped", "no axis feedback known at the image's stamp")
             why = self._implausible(m, A_p, C)
             if why is not None:
                 return self._count("rejected", why)
@@ -130,6 +133,7 @@ class Corrector:
         with self._lock:
             out = {k: self.counts.get(k, 0) for k in ("applied", "rejected", "invalid", "skipped", "fused")}
             out["last_reason"] = self.last_reason
+            out["by_reason"] = dict(self.reasons)
             est = self.estimator
             if est is not None:
                 out["estimate"] = {
@@ -144,7 +148,7 @@ class Corrector:
     # -- bookkeeping ------------------------------------------------------------------------------
     def _count(self, kind: str, reason: str) -> None:
         self.counts[kind] += 1
-        self.counts[f"{kind}: {reason.split(':')[0]}"] += 0  # the reason kinds seen, for the bench
+        self.reasons[reason.split(":")[0]] += 1
         self.last_reason = reason
         if kind == "invalid":
             log.warning("vision pose refused", extra={"fields": {"reason": reason}})
@@ -169,18 +173,20 @@ class Corrector:
             q = [c / p for c, p in zip(snap.cmd, self.loop.cpu)]
             self._rest = (pose_transforms(self.gw.platform.forward(np.array(q))), now)
 
-    def _commanded_at(self, stamp: float) -> tuple[np.ndarray | None, np.ndarray]:
-        """(target pose commanded at `stamp` (4x4, A), the correction its plan carried)."""
+    def _seen_at(self, stamp: float) -> tuple[np.ndarray | None, np.ndarray]:
+        """(the target pose the axes really had at `stamp` (4x4, A), the correction the plan then
+        carried). The image shows where the axes were, not where they were told to be: from the
+        drives' feedback around the stamp (RtLoop.actual_at), so a following lag is no error."""
+        q = self.loop.actual_at(stamp)
+        if q is None:
+            return None, np.eye(4)
+        A_p = pose_transforms(self.gw.platform.forward(np.array(q)))
         path_C = self._path_plan.correction if self._path_plan is not None else np.eye(4)
-        if self._rest is not None and stamp >= self._rest[1]:
-            return self._rest[0], path_C
         for plan, start in reversed(self._plans):
             if stamp >= start:
-                t = min(stamp - start, plan.duration)
                 # moves (the approach, the final alignment's) carry no correction of their own
-                is_move = math.isinf(plan.corridor_limit_mm)
-                return pose_transforms(plan.pose_at(t)), path_C if is_move else plan.correction
-        return None, np.eye(4)
+                return A_p, path_C if math.isinf(plan.corridor_limit_mm) else plan.correction
+        return A_p, path_C
 
     def _implausible(self, m: Measurement, A_p: np.ndarray, C: np.ndarray) -> str | None:
         """A pose far from where the plan believed the target (a wrong detection)."""

@@ -29,6 +29,10 @@ class Clock(Protocol):
 
     def release(self) -> None: ...
 
+    def stamp(self) -> float:
+        """Now, as the stamps of measurements are given: epoch seconds, or simulated seconds."""
+        ...
+
 
 class MonotonicClock:
     """time.monotonic_ns with a sleep-then-spin wait: sleep to `spin_ns` before the deadline, then spin.
@@ -69,6 +73,9 @@ class MonotonicClock:
     def release(self) -> None:
         sys.setswitchinterval(self.switch_s)
 
+    def stamp(self) -> float:
+        return time.time()
+
 
 class SteppedClock:
     """Simulated time: `sleep_until` jumps straight to the deadline, then calls `on_tick(now_ns)`.
@@ -97,6 +104,9 @@ class SteppedClock:
 
     def release(self) -> None:
         pass
+
+    def stamp(self) -> float:
+        return self._now / 1e9
 
 
 def set_realtime(priority: int) -> str:

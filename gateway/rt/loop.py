@@ -67,6 +67,7 @@ _HIST = 8
 _SETTLE_S = 5.0
 _STATUS_WINDOW = 2048
 _COMMAND_TIMEOUT_S = 5.0
+_ACTUAL_HISTORY = 1024
 
 
 class CommandError(ValueError):
@@ -205,6 +206,9 @@ class RtLoop:
         self.held = False
         """The previous cycle's RPDOs may have missed their SYNC: this cycle repeats its targets."""
         self._hist = [[0] * 5 for _ in range(_HIST)]
+        self._actual_hist: list[tuple] = [(-math.inf, (0,) * 5)] * _ACTUAL_HISTORY
+        """(stamp of a SYNC, actual counts its TPDOs reported), a ring the loop writes once a cycle."""
+        self._sync_stamp = -math.inf
         self._commands: deque[_Command] = deque()
         self._thread_id: int | None = None
         self._stop = threading.Event()
@@ -380,6 +384,7 @@ class RtLoop:
             if not master.wait_sync(synced, 4 * self.period_ns / 1e9):
                 self.stats.missed += 1
             sent = master.last_sync_ns
+            sync_stamp = master.last_sync_stamp
             deadline = (self._last_sync_ns or sent - self.period_ns) + self.period_ns
             self._last_sync_ns = sent
             gap = master.sync_count - synced - 1
@@ -395,6 +400,7 @@ class RtLoop:
             clock.sleep_until(deadline)
             sent = clock.now_ns()  # the frame is handed to the bus now
             master.sync()
+            sync_stamp = clock.stamp()
             clock.release()
             if self._last_sync_ns is not None and sent - self._last_sync_ns - self.period_ns > self.stall_ns:
                 stall = sent - self._last_sync_ns - self.period_ns
@@ -407,6 +413,10 @@ class RtLoop:
             # a TPDO samples at its SYNC: the response to the previous SYNC's target
             applied = self._hist[(link.feedback_sync - 1) % _HIST][i]
             self.ferr[i] = (applied - link.actual) / self.cpu[i]
+        # the positions read now were sampled at the previous SYNC
+        actual = tuple(link.actual for link in links)
+        self._actual_hist[self.cycle % _ACTUAL_HISTORY] = (self._sync_stamp, actual)
+        self._sync_stamp = sync_stamp
         # 8. supervision ---------------------------------------------------------------------------
         stats = self.stats
         if stall is not None:
@@ -759,6 +769,23 @@ class RtLoop:
             fault = self.fault
             cause = f" ({fault.message})" if fault else ""
             raise CommandError(f"cannot {what} in state {state}{cause}; needs {' or '.join(states)}")
+
+    def actual_at(self, stamp: float) -> list[float] | None:
+        """Actual axis values at `stamp` (the clock's stamp(): epoch or simulated seconds),
+        interpolated between the SYNCs around it; None if it is not in the last ~1000 cycles."""
+        n = self.cycle
+        ring = self._actual_hist
+        later = None
+        for k in range(n - 1, max(n - _ACTUAL_HISTORY, 0) - 1, -1):
+            t, counts = ring[k % _ACTUAL_HISTORY]
+            if t <= stamp:
+                if later is None:
+                    return [c / p for c, p in zip(counts, self.cpu)] if stamp - t < 2 * self.cycle_s else None
+                t1, c1 = later
+                w = (stamp - t) / (t1 - t) if t1 > t else 0.0
+                return [(a + w * (b - a)) / p for a, b, p in zip(counts, c1, self.cpu)]
+            later = (t, counts)
+        return None
 
     # -- status (any thread, from the published snapshot) --------------------------------------------
     def snapshot(self) -> dict:

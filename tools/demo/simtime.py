@@ -179,6 +179,7 @@ def run_sim(
             "corrections": int(c.get("applied", 0)),
             "corrections_refused": int(c.get("rejected", 0)) + int(c.get("invalid", 0)),
             "poses_fused": int(c.get("fused", 0)),
+            "refused_by_reason": c.get("by_reason", {}),
             "final_alignment": c.get("final"),
             "estimate": c.get("estimate"),
             "job": job["state"] if job else None,
