@@ -90,6 +90,9 @@ class SteppedClock:
     def __init__(self, start_ns: int = 0, on_tick: Callable[[int], None] | None = None):
         self._now = start_ns
         self.on_tick = on_tick
+        self.epoch_ns = 0
+        """stamp() counts from here: a simulation sets it at its job's start, so every stamp of a run
+        is the same float however long the start-up took."""
 
     def now_ns(self) -> int:
         return self._now
@@ -106,7 +109,7 @@ class SteppedClock:
         pass
 
     def stamp(self) -> float:
-        return self._now / 1e9
+        return (self._now - self.epoch_ns) / 1e9
 
 
 def set_realtime(priority: int) -> str:

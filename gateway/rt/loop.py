@@ -117,6 +117,8 @@ class Snapshot:
     fault: Fault | None
     cmd: tuple[int, ...]
     actual: tuple[int, ...]
+    actual_stamp: float
+    """clock.stamp() of the SYNC at which the drives sampled `actual`."""
     ferr: tuple[float, ...]
     statusword: tuple[int, ...]
     nmt: tuple[int, ...]
@@ -208,7 +210,9 @@ class RtLoop:
         self._hist = [[0] * 5 for _ in range(_HIST)]
         self._actual_hist: list[tuple] = [(-math.inf, (0,) * 5)] * _ACTUAL_HISTORY
         """(stamp of a SYNC, actual counts its TPDOs reported), a ring the loop writes once a cycle."""
-        self._sync_stamp = -math.inf
+        self._sync_stamps = [-math.inf] * _HIST
+        """stamp() of the SYNCs just sent, by SYNC number: when the TPDOs answering them sampled."""
+        self.actual_stamp = -math.inf
         self._commands: deque[_Command] = deque()
         self._thread_id: int | None = None
         self._stop = threading.Event()
@@ -405,6 +409,7 @@ class RtLoop:
             if self._last_sync_ns is not None and sent - self._last_sync_ns - self.period_ns > self.stall_ns:
                 stall = sent - self._last_sync_ns - self.period_ns
             self._last_sync_ns = sent
+        self._sync_stamps[master.sync_count % _HIST] = sync_stamp
         # 7. feedback --------------------------------------------------------------------------
         if clock.stepped:
             master.wait_feedback(self.feedback_wait_s)
@@ -413,10 +418,11 @@ class RtLoop:
             # a TPDO samples at its SYNC: the response to the previous SYNC's target
             applied = self._hist[(link.feedback_sync - 1) % _HIST][i]
             self.ferr[i] = (applied - link.actual) / self.cpu[i]
-        # the positions read now were sampled at the previous SYNC
+        # the positions read were sampled at the SYNC they answer (the previous one, or on a stepped
+        # clock the one just sent)
+        self.actual_stamp = self._sync_stamps[links[0].feedback_sync % _HIST]
         actual = tuple(link.actual for link in links)
-        self._actual_hist[self.cycle % _ACTUAL_HISTORY] = (self._sync_stamp, actual)
-        self._sync_stamp = sync_stamp
+        self._actual_hist[self.cycle % _ACTUAL_HISTORY] = (self.actual_stamp, actual)
         # 8. supervision ---------------------------------------------------------------------------
         stats = self.stats
         if stall is not None:
@@ -474,6 +480,7 @@ class RtLoop:
             fault=self.fault,
             cmd=tuple(self.cmd),
             actual=tuple(link.actual for link in links),
+            actual_stamp=self.actual_stamp,
             ferr=tuple(self.ferr),
             statusword=tuple(link.statusword for link in links),
             nmt=tuple(link.nmt_state for link in links),

@@ -11,7 +11,7 @@ Every cycle, in the loop's thread (SteppedClock.on_tick, right before the cycle'
 - the pose is delivered to the Corrector at its stamp plus the vision's processing latency,
   modelled from the service's measured times (VISION_LATENCY_S per stage), not from this
   machine's, so the outcome does not depend on how busy the machine is;
-- the Corrector's tick runs every TICK_S of simulated time (the final alignment's steps).
+- the Corrector's tick runs every TICK_NS of simulated time (the final alignment's steps).
 
 The camera renders and the vision service measures a centred window of the sensor that holds the
 target over the whole path (`sensor_window`): the same camera, seven times fewer pixels than the
@@ -40,7 +40,7 @@ from gateway.config import AXIS_NAMES, CellConfig, load_config
 from gateway.daemon import Gateway
 from gateway.messaging.gateway import StartRequest
 from gateway.messaging.vision import CameraFrame
-from gateway.record import read_record
+from gateway.record import STATES, read_record
 from gateway.rt.clock import SteppedClock
 from gateway.trajectory.path import load_path
 from vision.render import Effects, render_frame
@@ -51,7 +51,7 @@ from .cell import record_figures
 VISION_LATENCY_S = {"ellipse": 0.10, "lowrank": 0.10, "track": 0.012, "none": 0.012}
 """Capture to publication per stage, s: medians of tools/bench/vision.py (full solve ~100 ms,
 tracking ~9 ms) plus a few ms of transport."""
-TICK_S = 0.02
+TICK_NS = 20_000_000
 CAMERA_RATE_HZ = 2.0
 """The simulated camera's frame rate (a real one gives 10-30 Hz; here each simulated frame costs
 tens of ms of rendering and measuring)."""
@@ -89,48 +89,56 @@ def sim_config(base: CellConfig, workdir: Path, seed: int) -> CellConfig:
 class SimCamera:
     """Camera, vision service and the hand-over of poses, run from the stepped clock's tick."""
 
-    def __init__(self, cfg: CellConfig, gw: Gateway, plant: CellPlant, seed: int, corrected: bool):
-        self.cfg, self.gw, self.plant, self.corrected = cfg, gw, plant, corrected
+    def __init__(
+        self, cfg: CellConfig, gw: Gateway, clock: SteppedClock, plant: CellPlant, seed: int, corrected: bool
+    ):
+        self.cfg, self.gw, self.clock, self.plant, self.corrected = cfg, gw, clock, plant, corrected
         self.rng = np.random.default_rng(seed)
         self.effects = Effects(supersample=4)
         self.vision = VisionService(cfg)
-        self.period = 1.0 / cfg.camera.rate_hz
-        self.next_frame: float | None = None
-        self.next_tick = 0.0
+        self.period_ns = round(1e9 / cfg.camera.rate_hz)
+        self.next_frame_ns = 0
+        self.next_tick_ns = 0
         self.seq = 0
-        self.due: list[tuple[float, int, dict]] = []
+        self.due: list[tuple[int, int, dict]] = []
         self.frames = 0
-        self.job_started_s: float | None = None
+        self.started = False
 
     def on_tick(self, now_ns: int) -> None:
-        t = now_ns * 1e-9
+        """Everything of this cycle, in integer nanoseconds from the job's start (exact, so a run
+        does not depend on how many cycles the start-up took)."""
         loop, corrector = self.gw.loop, self.gw.corrector
         snap = loop.snapshot_now
-        if self.job_started_s is None:
+        if not self.started:
             if snap.job is None:
                 return
-            self.job_started_s = t
-            self.next_frame = t
-        while self.due and self.due[0][0] <= t:
+            self.started = True
+            self.clock.epoch_ns = now_ns - 10**9  # the job starts at stamp 1.0 s
+        rel = now_ns - self.clock.epoch_ns
+        t = self.clock.stamp()
+        while self.due and self.due[0][0] <= rel:
             _, _, message = heapq.heappop(self.due)
             corrector.handle(message, t)
-        if self.corrected and t >= self.next_frame:
-            self.next_frame += self.period
-            self._frame(t, snap)
-        if t >= self.next_tick:
-            self.next_tick = t + TICK_S
+        if self.corrected and rel >= self.next_frame_ns:
+            self.next_frame_ns = max(self.next_frame_ns, rel) + self.period_ns
+            self._frame(rel, t, snap)
+        if rel >= self.next_tick_ns:
+            self.next_tick_ns = rel + TICK_NS
             corrector.tick(t)
 
-    def _frame(self, t: float, snap) -> None:
+    def _frame(self, rel_ns: int, t: float, snap) -> None:
         counts = np.array(snap.actual)
         q = self.plant.platform.joints.from_counts(counts)
         img = render_frame(self.cfg, self.plant.target_in_B(q), self.rng, self.effects)
         h, w = img.shape
-        meta = CameraFrame(stamp=t, seq=self.seq, width=w, height=h)
+        meta = CameraFrame(
+            stamp=snap.actual_stamp, seq=self.seq, width=w, height=h
+        )  # when the axes were there
         self.seq += 1
         pose = self.vision.handle(meta, img)
         self.frames += 1
-        heapq.heappush(self.due, (t + VISION_LATENCY_S[pose.stage], self.seq, pose.model_dump()))
+        latency_ns = round(VISION_LATENCY_S[pose.stage] * 1e9)
+        heapq.heappush(self.due, (rel_ns + latency_ns, self.seq, pose.model_dump()))
 
 
 def run_sim(
@@ -152,7 +160,7 @@ def run_sim(
         drives = DriveSet(cfg, can.Bus(interface="virtual", channel=cfg.can.channel)).start(clock=False)
         gw = Gateway(cfg, bus=can.Bus(interface="virtual", channel=cfg.can.channel), clock=clock)
         gw.loop.feedback_wait_s = 5.0  # the drives answer every SYNC before the loop goes on
-        camera = SimCamera(cfg, gw, plant, seed, corrected)
+        camera = SimCamera(cfg, gw, clock, plant, seed, corrected)
         clock.on_tick = camera.on_tick
         wall0 = time.monotonic()
         try:
@@ -170,6 +178,9 @@ def run_sim(
         q_end = plant.platform.joints.from_counts(counts)
         distance, angle = plant.error_to(q_end, load_path(cfg)[-1])
         header, cycles, events = read_record(gw.record.path)
+        # from the job's start: the start-up before it takes as many cycles as the machine allows
+        running = np.flatnonzero(cycles["state"] == STATES.index("RUNNING"))
+        cycles = cycles[running[0] :] if len(running) else cycles
         c = status["corrections"]
         job = status["job"]
         simulated = float(cycles["t_s"][-1] - cycles["t_s"][0]) if len(cycles) else 0.0
