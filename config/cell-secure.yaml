@@ -1,9 +1,11 @@
 # cellgate production cell: config/cell.yaml with Zenoh authentication and access control on.
-# Every process authenticates (user/password, transport/auth/usrpwd); the hub (the daemon)
-# checks the users in zenoh-users.txt and its access control (zenoh-secure.json5) allows the
-# gateway commands (cell/<id>/gateway/cmd/**) only to the `operator` user. Processes of other
-# roles use their own copy of zenoh-secure.json5 with their user (see README "Security").
-# Units: lengths in mm, angles in degrees, rates per second. See README "Configuration".
+# Every process authenticates (user/password, transport/auth/usrpwd); the daemon is the hub: it
+# checks the users in zenoh-users.txt and applies the access control of zenoh-secure.json5 by
+# role: only `operator` commands (cell/<id>/gateway/cmd/*), only `vision` publishes vision/pose,
+# only `laser` laser/normal, `monitor` reads the status only. This file's processes run as
+# `operator` (credentials/operator.txt); a service runs with the same file under its own user:
+#   CELLGATE_ZENOH_CREDENTIALS=/etc/cellgate/credentials/vision.txt cellgate vision serve ...
+# See docs/security.md. Units: lengths in mm, angles in degrees, rates per second.
 cell_id: "1"
 cycle_ms: 2.0                 # real-time cycle = SYNC period, ms
 
@@ -50,9 +52,10 @@ can:
   bitrate: 1000000
 
 zenoh:                        # loopback only, multicast scouting always off
-  mode: peer
+  mode: client                # every message passes the daemon's access control
   endpoint: tcp/127.0.0.1:7447   # the daemon listens here, every other process connects here
-  config_file: zenoh-secure.json5  # authentication (usrpwd) and access control
+  config_file: zenoh-secure.json5  # authentication (usrpwd) and access control by role
+  credentials_file: credentials/operator.txt   # this process's user; $CELLGATE_ZENOH_CREDENTIALS overrides
 
 trajectory:
   path: standard_path.csv     # target-centre path in the nacelle frame B

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import difflib
+import re
 import types
 import typing
 from pathlib import Path
@@ -33,17 +34,71 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     except OSError as exc:
         raise ConfigError(f"{file}: cannot read config: {exc.strerror or exc}") from None
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=StrictLoader)  # StrictLoader is a SafeLoader
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f":{mark.line + 1}:{mark.column + 1}" if mark is not None else ""
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        raise ConfigError(f"{file}{where}: YAML syntax error: {problem}") from None
+        kind = "YAML error" if isinstance(exc, yaml.constructor.ConstructorError) else "YAML syntax error"
+        raise ConfigError(f"{file}{where}: {kind}: {problem}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{file}: the config must be a YAML mapping of sections, got {type(data).__name__}")
     if overrides:
         data = _merged(data, overrides)
     return config_from_dict(data, source=file)
+
+
+class StrictLoader(yaml.SafeLoader):
+    """yaml.SafeLoader without YAML 1.1's surprises: a key given twice is an error, `1e12` is a
+    number (1.1 wants `1.0e+12`), and the integers 1.1 reads in base 8 (`010`) or base 60 (`1:30`)
+    are refused with how to write them."""
+
+    def construct_mapping(self, node, deep=False):
+        seen: dict = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if isinstance(key, str | int | float | bool) and key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None,
+                    None,
+                    f"duplicate key {key!r} (first given on line {seen[key] + 1})",
+                    key_node.start_mark,
+                )
+            if isinstance(key, str | int | float | bool):
+                seen[key] = key_node.start_mark.line
+        return super().construct_mapping(node, deep=deep)
+
+    def construct_yaml_int(self, node):
+        text = str(node.value).replace("_", "").lstrip("+-")
+        if len(text) > 1 and text[0] == "0" and text.isdigit():
+            raise yaml.constructor.ConstructorError(
+                None,
+                None,
+                f"{node.value} is an octal number in YAML 1.1; write it without the leading 0",
+                node.start_mark,
+            )
+        return self._not_base_60(node) or super().construct_yaml_int(node)
+
+    def construct_yaml_float(self, node):
+        return self._not_base_60(node) or super().construct_yaml_float(node)
+
+    @staticmethod
+    def _not_base_60(node) -> None:
+        if ":" in str(node.value):
+            raise yaml.constructor.ConstructorError(
+                None,
+                None,
+                f"{node.value} is a base-60 number in YAML 1.1; write the value itself or quote it",
+                node.start_mark,
+            )
+
+
+StrictLoader.add_constructor("tag:yaml.org,2002:int", StrictLoader.construct_yaml_int)
+StrictLoader.add_constructor("tag:yaml.org,2002:float", StrictLoader.construct_yaml_float)
+# Exponent floats without a dot (1e12, 5E-3): YAML 1.2 and every other reader take them as numbers.
+StrictLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float", re.compile(r"^[-+]?[0-9][0-9_]*[eE][-+]?[0-9]+$"), list("-+0123456789")
+)
 
 
 def config_from_dict(data: dict[str, Any], source: Path | str = "<config>") -> CellConfig:
