@@ -39,3 +39,12 @@ class TrajectoryConfig(Section):
     acceleration_fraction: Fraction = 0.85
     jerk_fraction: Fraction = 0.85
     max_duration_s: PositiveFloat = 1800.0
+    jobs_dir: str | None = Field(
+        None,
+        description="Directory of the path files a `start` command may name (relative to the config file); "
+        "a name outside it and outside the config file's directory is refused. Unset: the config file's "
+        "directory only.",
+    )
+    max_job_bytes: Annotated[int, Field(ge=1, le=1 << 30)] = Field(
+        4 << 20, description="Largest path file a `start` command may name, bytes (4 MB: 100 000 points)."
+    )

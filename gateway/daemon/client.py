@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import contextlib
 import json
+import socket
 import threading
 import time
+import uuid
 
 from gateway.config import CellConfig
+from gateway.config.zenoh import endpoint_host
 from gateway.messaging import KeySpace, MessageError, decode, open_session
 from gateway.messaging.gateway import CommandReply, GatewayStatus
+from gateway.messaging.session import credentials_of
 
 
 class DaemonError(ValueError):
@@ -22,7 +26,12 @@ class DaemonClient:
     def __init__(self, cfg: CellConfig):
         self.cfg = cfg
         self.keys = KeySpace(cfg.cell_id)
-        self.session = open_session(cfg)
+        try:
+            self.session = open_session(cfg)
+        except Exception as exc:  # zenoh.ZError: a client-mode session that could not join the hub
+            if type(exc).__name__ != "ZError":
+                raise
+            raise DaemonError(why_not_connected(cfg)) from None
         self._seq = 0
 
     def __enter__(self) -> DaemonClient:
@@ -34,10 +43,15 @@ class DaemonClient:
     def close(self) -> None:
         self.session.close()
 
-    def command(self, verb: str, timeout: float = 60.0, **args) -> dict:
-        """Send a command; its result object, or DaemonError with the daemon's one-line reason."""
+    def command(self, verb: str, timeout: float = 60.0, request_id: str | None = None, **args) -> dict:
+        """Send a command; its result object, or DaemonError with the daemon's one-line reason.
+
+        Every command carries a request id (a fresh one unless given): the daemon runs a request
+        once and answers a repeat of it (a retry after a lost answer) with the first answer.
+        """
         self._seq += 1
-        payload = json.dumps({"stamp": time.time(), "seq": self._seq, **args}, allow_nan=False)
+        request = {"stamp": time.time(), "seq": self._seq, "request_id": request_id or uuid.uuid4().hex}
+        payload = json.dumps({**request, **args}, allow_nan=False)
         replies = self.session.get(self.keys.gateway_cmd(verb), payload=payload, timeout=timeout)
         for reply in replies:
             sample = reply.ok if reply.ok is not None else reply.err
@@ -81,3 +95,19 @@ class DaemonClient:
             return got[0]
         finally:
             sub.undeclare()
+
+
+def why_not_connected(cfg: CellConfig) -> str:
+    """One line on why a session could not join the hub: nothing listens, or the hub refused us."""
+    endpoint = cfg.zenoh.endpoint
+    port = int(endpoint.rsplit(":", 1)[1])
+    try:
+        socket.create_connection((endpoint_host(endpoint), port), timeout=1.0).close()
+    except OSError:
+        return f"no gateway daemon listening at {endpoint} (is `cellgate run` running?)"
+    creds = credentials_of(cfg)
+    user = f"user {creds[0]!r}" if creds else "no user (zenoh.credentials_file is not set)"
+    return (
+        f"the gateway daemon at {endpoint} refused this session: authentication failed for {user}; "
+        "check the credentials against the daemon's users"
+    )

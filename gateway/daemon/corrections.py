@@ -21,6 +21,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from gateway.messaging import KeySpace, MessageError, decode
+from gateway.messaging.replay import ReplayGuard
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +38,8 @@ class CorrectionWorker:
         """(job id, the nacelle poses N_true the job's last measurements implied, newest last)."""
         self._wake = threading.Condition()
         self._stop = False
+        c = gateway.cfg.correction
+        self._replay = ReplayGuard(forget_s=c.max_age_s + c.max_future_s)  # gateway.messaging.replay
         self._sub = session.declare_subscriber(KeySpace(gateway.cfg.cell_id).vision_pose, self._on_sample)
         self._thread = threading.Thread(target=self._run, name="corrections", daemon=True)
         self._thread.start()
@@ -47,6 +50,9 @@ class CorrectionWorker:
         except MessageError as exc:
             self._count("invalid", str(exc))
             return
+        if refusal := self._replay.check(ReplayGuard.source_of(sample), pose.seq, pose.stamp):
+            self._count("replayed", refusal)
+            return
         with self._wake:
             self._latest = pose
             self._wake.notify()
@@ -55,7 +61,7 @@ class CorrectionWorker:
         c = self.gw.corrections
         c[kind] = c.get(kind, 0) + 1
         c["last_reason"] = reason
-        if kind == "invalid":
+        if kind in ("invalid", "replayed"):
             log.warning("vision pose refused", extra={"fields": {"reason": reason}})
 
     def _run(self) -> None:

@@ -36,6 +36,8 @@ from gateway.rt.clock import Clock
 from gateway.rt.loop import CommandError, Job, RtLoop
 from gateway.trajectory import plan_move
 
+from .jobs import read_job
+
 log = logging.getLogger(__name__)
 
 
@@ -152,26 +154,28 @@ class Gateway:
         handler = getattr(self, f"_cmd_{verb}", None)
         if handler is None:
             raise CommandError(f"unknown command {verb!r}")
+        if verb == "start":  # the job file is read off the command lock (gateway.daemon.jobs)
+            request = read_job(self.cfg, request)
         with self._cmd:
             result = handler(request)
-        self.loop.event("command", verb=verb, result=result)
+        if verb != "status":  # a status query is no event: the status is published anyway
+            self.loop.event("command", verb=verb, result=result)
         return result
 
     def _cmd_status(self, request) -> dict:
         return self.status()
 
-    def _cmd_start(self, request) -> dict:
-        from gateway.trajectory import plan_path, read_path
+    def _cmd_start(self, job_file) -> dict:
+        from gateway.trajectory import plan_path
 
         self.loop._require("start a job", "IDLE")
-        path_B = read_path(request.path) if request.path else None
-        plan = plan_path(self.cfg, path_B=path_B)
+        plan = plan_path(self.cfg, path_B=job_file.path_B)
         plans = [plan]
         q_now = np.array(self.loop.current_q())
         gap = np.abs(np.asarray(plan.q[0]) - q_now)
         if (gap > np.array(self.loop.end_tol)).any():
             plans.insert(0, self._plan_move(q_now, plan.pose[0]))
-        job = Job(Path(request.path).name if request.path else "standard path", plans, id=next(self._job_ids))
+        job = Job(job_file.name, plans, id=next(self._job_ids))
         self.loop.start_job(job)
         return {
             "job": job.id,

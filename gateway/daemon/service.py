@@ -1,9 +1,11 @@
-"""The daemon's Zenoh face: command queryables, the status publisher, the vision subscriber.
+"""The daemon's Zenoh face: the command queryable, the status publisher.
 
-- `cell/<id>/gateway/cmd/<verb>`: one queryable per verb (gateway.messaging.gateway.VERBS). The
-  payload is validated as that verb's request model; the answer is a CommandReply: `reply` when
-  the command succeeded, `reply_err` (same JSON, ok=false, one-line error) when it was refused.
-  A refused command changes nothing.
+- `cell/<id>/gateway/cmd/<verb>`: commands (gateway.messaging.gateway.VERBS), each served only on
+  its exact key: one queryable on `cmd/**` answers a query on any other key (a wildcard such as
+  `cmd/**`, several verbs, an unknown verb) with a refusal and runs nothing. The payload is validated
+  as that verb's request model; the answer is a CommandReply: `reply` when the command succeeded,
+  `reply_err` (same JSON, ok=false, one-line error) when it was refused. A refused command changes
+  nothing. A request with a request_id runs once: a repeat gets the first answer (Answers).
 - `cell/<id>/gateway/status`: GatewayStatus at gateway.status_hz.
 """
 
@@ -12,6 +14,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import OrderedDict
 
 from gateway.messaging import KeySpace, decode, encode
 from gateway.messaging.gateway import REQUESTS, VERBS, CommandReply, GatewayStatus
@@ -26,8 +29,45 @@ def parse_request(verb: str, payload: bytes | None):
     return decode(REQUESTS[verb], bytes(payload or b"").strip() or b"{}", name=verb)
 
 
+class Answers:
+    """The answers of the last `capacity` requests by request id, so a repeat is answered, not run.
+
+    `answer(request_id, what, run)` calls `run()` for a new id and keeps its (ok, payload); a repeat
+    of the same request waits for the first run if it is still going and gets its answer; an id
+    that arrives with another request (`what` differs) is refused.
+    """
+
+    def __init__(self, capacity: int = 1024):
+        self.capacity = capacity
+        self._lock = threading.Lock()
+        self._entries: OrderedDict[str, tuple[str, threading.Event, list]] = OrderedDict()
+
+    def answer(self, request_id: str, what: str, run) -> tuple[bool, bytes]:
+        with self._lock:
+            entry = self._entries.get(request_id)
+            first = entry is None
+            if first:
+                entry = (what, threading.Event(), [])
+                self._entries[request_id] = entry
+                while len(self._entries) > self.capacity:
+                    self._entries.popitem(last=False)
+        seen, done, out = entry
+        if seen != what:
+            raise ValueError(f"request_id {request_id!r} was already used for another request")
+        if first:
+            try:
+                out.append(run())
+            finally:
+                done.set()
+        else:
+            done.wait()
+        if not out:  # the first run raised something unexpected: no answer to repeat
+            raise RuntimeError(f"request_id {request_id!r}: the first run of this request failed")
+        return out[0]
+
+
 class ZenohService:
-    """Declares the queryables and runs the status publisher on an open Zenoh session."""
+    """Declares the command queryable and runs the status publisher on an open Zenoh session."""
 
     def __init__(self, gateway: Gateway, session):
         self.gw = gateway
@@ -36,9 +76,9 @@ class ZenohService:
         self._seq = 0
         self._seq_lock = threading.Lock()
         self._stop = threading.Event()
-        self._queryables = [
-            session.declare_queryable(self.keys.gateway_cmd(verb), self._handler(verb)) for verb in VERBS
-        ]
+        self.answers = Answers()
+        self._verbs = {self.keys.gateway_cmd(verb): verb for verb in VERBS}
+        self._queryable = session.declare_queryable(self.keys.gateway_cmd("**"), self._on_query)
         self._publisher = session.declare_publisher(self.keys.gateway_status)
         self._thread = threading.Thread(target=self._publish_status, name="status-pub", daemon=True)
         self._thread.start()
@@ -48,26 +88,46 @@ class ZenohService:
             self._seq += 1
             return self._seq
 
-    def _handler(self, verb: str):
-        def on_query(query) -> None:
+    def _on_query(self, query) -> None:
+        key = str(query.key_expr)
+        verb = self._verbs.get(key)
+        try:
+            if verb is None:
+                raise ValueError(
+                    f"{key}: commands are served only on their exact key {self.keys.gateway_cmd('<verb>')}, "
+                    f"<verb> one of {', '.join(VERBS)}; nothing was run"
+                )
             payload = query.payload.to_bytes() if query.payload is not None else None
-            try:
-                request = parse_request(verb, payload)
-                result = self.gw.command(verb, request)
-                reply = CommandReply(
-                    stamp=time.time(), seq=self._next_seq(), verb=verb, ok=True, result=result
-                )
-                query.reply(query.key_expr, encode(reply))
-            except Exception as exc:  # every refusal is answered, none kills the daemon
-                known = isinstance(exc, (ValueError, RuntimeError, TimeoutError))
-                message = str(exc) if known else f"{type(exc).__name__}: {exc}"
-                log.warning("command refused", extra={"fields": {"verb": verb, "error": message}})
-                reply = CommandReply(
-                    stamp=time.time(), seq=self._next_seq(), verb=verb, ok=False, error=message
-                )
-                query.reply_err(encode(reply))
+            request = parse_request(verb, payload)
+            if request.request_id is None:
+                ok, answer = self._run(verb, request)
+            else:
+                what = f"{verb} {request.model_dump_json(exclude={'stamp', 'seq'})}"
+                ok, answer = self.answers.answer(request.request_id, what, lambda: self._run(verb, request))
+        except Exception as exc:  # a request refused before it could run
+            ok, answer = False, self._refusal(verb or "?", exc)
+        if ok:
+            query.reply(query.key_expr, answer)
+        else:
+            query.reply_err(answer)
 
-        return on_query
+    def _run(self, verb: str, request) -> tuple[bool, bytes]:
+        """(ok, the encoded CommandReply) of one command; every refusal is answered, none kills the daemon."""
+        try:
+            result = self.gw.command(verb, request)
+        except Exception as exc:
+            return False, self._refusal(verb, exc)
+        return True, encode(
+            CommandReply(stamp=time.time(), seq=self._next_seq(), verb=verb, ok=True, result=result)
+        )
+
+    def _refusal(self, verb: str, exc: Exception) -> bytes:
+        known = isinstance(exc, (ValueError, RuntimeError, TimeoutError))
+        message = str(exc) if known else f"{type(exc).__name__}: {exc}"
+        log.warning("command refused", extra={"fields": {"verb": verb, "error": message}})
+        return encode(
+            CommandReply(stamp=time.time(), seq=self._next_seq(), verb=verb, ok=False, error=message)
+        )
 
     def _publish_status(self) -> None:
         period = 1.0 / self.gw.cfg.gateway.status_hz
@@ -84,6 +144,5 @@ class ZenohService:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2.0)
-        for q in self._queryables:
-            q.undeclare()
+        self._queryable.undeclare()
         self._publisher.undeclare()

@@ -9,11 +9,16 @@ GatewayStatus (published at gateway.status_hz):
   corrections: {applied, rejected, last_reason}; cycle: {period_ms, count, jitter_us {p50, p99, max},
   busy_us, late, missed, overruns, cpu_share}.
 
-Command requests (query payload, JSON; an empty payload means `{}` for verbs without arguments):
-  start: {path?: CSV file of a path in frame B (default: trajectory.path)}
+Command requests (query payload, JSON; an empty payload means `{}` for verbs without arguments),
+served only on their exact key (a wildcard or an unknown verb is refused, nothing runs):
+  start: {path?: CSV file of a path in frame B (default: trajectory.path); only inside
+    trajectory.jobs_dir or the config's directory, see gateway.daemon.jobs}
   move:  {pose: [x, y, z mm, pitch, yaw deg]} (target centre in frame A)
   pause, resume, abort, reset, status, align: {} (align: {timeout_s?})
   Unknown keys, wrong types and non-finite numbers are refused. stamp and seq are optional here.
+  request_id (optional, 1-64 of A-Z a-z 0-9 _ . : -): a request is run once per id; a repeat of it
+  (a retry after a lost answer) gets the first answer; an id reused for another request is refused.
+  The cellgate client sends a fresh id with every command.
 
 CommandReply (the answer; an error is sent as a zenoh error reply with the same JSON):
   stamp, seq; verb; ok; result (object) or error (one line naming what is wrong).
@@ -96,6 +101,7 @@ class CommandRequest(BaseModel):
 
     stamp: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
     seq: Annotated[int, Field(ge=0)] | None = None
+    request_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.:-]{1,64}$")] | None = None
 
 
 class StartRequest(CommandRequest):

@@ -28,6 +28,7 @@ PATH_KEYS = (
 )
 """Keys of the Zenoh config that hold file paths (resolved against the config file's directory)."""
 DICTIONARY_KEY = PATH_KEYS[0]
+USER_KEY = "transport/auth/usrpwd/user"
 
 
 def base_config(cfg: CellConfig):
@@ -83,8 +84,8 @@ def zenoh_config(cfg: CellConfig, hub: bool = False):
     """
     z = cfg.zenoh
     conf = base_config(cfg)
-    secure = authenticated(conf)
-    if z.allow_remote and not secure:
+    creds = None if hub else credentials_of(cfg)
+    if z.allow_remote and not authenticated(conf):
         raise ConfigError(
             f"{cfg.resolve(z.config_file)}: zenoh.allow_remote needs authentication: set "
             f"{DICTIONARY_KEY} (user/password)"
@@ -95,14 +96,14 @@ def zenoh_config(cfg: CellConfig, hub: bool = False):
         conf.insert_json5("listen/endpoints", json.dumps([z.endpoint]))
         conf.insert_json5("connect/endpoints", "[]")
         return conf
+    secure = authenticated(conf) or creds is not None or json.loads(conf.get_json(USER_KEY)) is not None
     mode = "client" if secure else z.mode
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5(DICTIONARY_KEY, "null")  # the users' passwords are the hub's alone
     # The hub enforces the access control; here it would judge the hub, a peer with no user name.
     conf.insert_json5("access_control/enabled", "false")
-    creds = credentials_of(cfg)
     if creds is not None:
-        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(creds[0]))
+        conf.insert_json5(USER_KEY, json.dumps(creds[0]))
         conf.insert_json5("transport/auth/usrpwd/password", json.dumps(creds[1]))
     conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"] if mode == "peer" else []))
     conf.insert_json5("connect/endpoints", json.dumps([z.endpoint]))

@@ -2,10 +2,13 @@
 
 A record is a directory `<record_dir>/<UTC start time>/` holding
 
-- `header.json`: format version, config file, cycle_ms, axis names, counts_per_unit and the numpy
-  dtype of a cycle row (`descr`), written once at the start.
+- `header.json`, written once at the start: format version, start time, cell_id, cycle_ms, axis
+  names, counts_per_unit, the state names, the validated cell config (`config`, every key with its
+  value, as `gateway.config.config_from_dict` reads it back) and the numpy dtype of a cycle row
+  (`dtype`: names, formats, offsets and itemsize, which `numpy.dtype(header["dtype"])` takes as it is).
 - `cycles.bin`: raw little-endian rows of CYCLE_DTYPE, one per cycle, appended. Read it with
-  `numpy.fromfile(path, dtype=CYCLE_DTYPE)` (a partial last row after a crash is dropped).
+  `numpy.fromfile(path, dtype=numpy.dtype(header["dtype"]))` (a partial last row after a crash is
+  dropped), or with read_record().
 - `events.jsonl`: one JSON object per line: `{"t": monotonic s, "wall": epoch s, "kind": .., ...}`
   (state changes, commands, faults with their cause, corrections, job start/end).
 
@@ -33,7 +36,8 @@ import numpy as np
 
 from gateway.config import AXIS_NAMES, CellConfig
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2: the header holds the config and a dtype numpy takes as it is."""
 STATES = (
     "DISABLED",
     "ENABLING",
@@ -64,6 +68,21 @@ CYCLE_DTYPE = np.dtype(
 )
 
 
+def dtype_to_json(dtype: np.dtype) -> dict:
+    """A structured dtype as the JSON object numpy.dtype() takes back unchanged (names, formats, ...)."""
+    formats = []
+    for name in dtype.names:
+        field = dtype.fields[name][0]
+        base, shape = field.subdtype if field.subdtype is not None else (field, ())
+        formats.append(f"{shape}{base.str}" if shape else base.str)
+    return {
+        "names": list(dtype.names),
+        "formats": formats,
+        "offsets": [dtype.fields[n][1] for n in dtype.names],
+        "itemsize": dtype.itemsize,
+    }
+
+
 class RunRecord:
     """Writer of one run record (see the module docstring)."""
 
@@ -80,7 +99,8 @@ class RunRecord:
             "axes": list(AXIS_NAMES),
             "counts_per_unit": [cfg.axes[n].counts_per_unit for n in AXIS_NAMES],
             "states": list(STATES),
-            "dtype": [list(d) if len(d) == 2 else [d[0], d[1], list(d[2])] for d in CYCLE_DTYPE.descr],
+            "config": cfg.model_dump(mode="json"),
+            "dtype": dtype_to_json(CYCLE_DTYPE),
         }
         (self.path / "header.json").write_text(json.dumps(header, indent=1) + "\n")
         self._cycles = open(self.path / "cycles.bin", "ab")  # noqa: SIM115 (closed in close())
@@ -157,9 +177,10 @@ def read_record(path: str | Path) -> tuple[dict, np.ndarray, list[dict]]:
         raise ValueError(
             f"{path}: run record format {header.get('format')!r}, this reader knows {FORMAT_VERSION}"
         )
+    dtype = np.dtype(header["dtype"])
     raw = (path / "cycles.bin").read_bytes()
-    usable = len(raw) - len(raw) % CYCLE_DTYPE.itemsize
-    rows = np.frombuffer(raw[:usable], dtype=CYCLE_DTYPE)
+    usable = len(raw) - len(raw) % dtype.itemsize
+    rows = np.frombuffer(raw[:usable], dtype=dtype)
     events = []
     for line in (path / "events.jsonl").read_text(encoding="utf-8").splitlines():
         try:

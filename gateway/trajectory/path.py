@@ -1,7 +1,9 @@
 """The standard path in the nacelle frame B, and the homogeneous transforms that carry it into A.
 
-Path file (CSV, UTF-8): optional `#` comment lines, then a header naming exactly the columns
-`x_mm,z_mm,alpha_deg` (any order), then one row per path point. Each row is the target-centre pose
+Path file (CSV, UTF-8, a regular file of at most MAX_PATH_BYTES unless told otherwise): optional
+`#` comment lines, then a header naming exactly the columns `x_mm,z_mm,alpha_deg` (any order), then
+one row per path point. An error names the file, the line number and the problem, never the content
+of a line (a path file named by a caller may be any file). Each row is the target-centre pose
 
     B_i = [R_Y(alpha_i), (x_i, 0, z_i)]                                   (paper 000, eq. 7)
 
@@ -17,6 +19,8 @@ from __future__ import annotations
 
 import csv
 import io
+import os
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -28,18 +32,37 @@ from gateway.kinematics import PosePlatform
 from .errors import PathError
 
 PATH_COLUMNS = ("x_mm", "z_mm", "alpha_deg")
+MAX_PATH_BYTES = 4 << 20
+"""Largest path file read by default (the standard path is 30 kB; 4 MB is 100 000 points)."""
 
 
-def read_path(source: str | Path) -> np.ndarray:
-    """Read a path file into an (M, 3) array [x_mm, z_mm, alpha_deg]; PathError names file and line."""
+def read_path(source: str | Path, max_bytes: int = MAX_PATH_BYTES, name: str | None = None) -> np.ndarray:
+    """Read a path file into an (M, 3) array [x_mm, z_mm, alpha_deg]; PathError names file and line.
+
+    Only a regular file of at most `max_bytes` is read (a device, FIFO or huge file is refused before
+    any of it is read, without blocking); `name` is how errors call the file (default: its path).
+    """
     file = Path(source)
+    name = name or str(file)
     try:
-        text = file.read_text(encoding="utf-8")
+        fd = os.open(file, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
     except OSError as exc:
-        raise PathError(f"{file}: cannot read path file: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise PathError(f"{file}: not a UTF-8 text file") from None
-    return parse_path(text, str(file))
+        raise PathError(f"{name}: cannot read path file: {exc.strerror or exc}") from None
+    with os.fdopen(fd, "rb") as f:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise PathError(f"{name}: not a regular file")
+        if info.st_size > max_bytes:
+            raise PathError(f"{name}: {info.st_size} bytes, more than the {max_bytes} a path file may have")
+        data = f.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise PathError(f"{name}: more than the {max_bytes} bytes a path file may have")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        raise PathError(f"{name}:{line}: not UTF-8 text") from None
+    return parse_path(text, name)
 
 
 def parse_path(text: str, name: str = "<path>") -> np.ndarray:
@@ -53,11 +76,11 @@ def parse_path(text: str, name: str = "<path>") -> np.ndarray:
         raise PathError(f"{name}: empty path file (expected a header {','.join(PATH_COLUMNS)})")
     header_line, header = rows[0]
     names = [c.strip() for c in next(csv.reader(io.StringIO(header)))]
-    unknown = [c for c in names if c not in PATH_COLUMNS]
+    unknown = [k for k, c in enumerate(names, start=1) if c not in PATH_COLUMNS]
     missing = [c for c in PATH_COLUMNS if c not in names]
     if unknown or missing or len(set(names)) != len(names):
         what = (
-            f"unknown column {unknown[0]!r}"
+            f"column {unknown[0]} of {len(names)} is not a known column"
             if unknown
             else (f"missing column {missing[0]!r}" if missing else "repeated column")
         )
@@ -72,9 +95,7 @@ def parse_path(text: str, name: str = "<path>") -> np.ndarray:
             try:
                 values[k, j] = float(cells[col])
             except ValueError:
-                raise PathError(
-                    f"{name}:{n}: {PATH_COLUMNS[j]} is not a number: {cells[col].strip()!r}"
-                ) from None
+                raise PathError(f"{name}:{n}: {PATH_COLUMNS[j]} is not a number") from None
     lines = [n for n, _ in rows[1:]]
     return check_path(values, name, lines)
 
@@ -95,8 +116,7 @@ def check_path(path_B, name: str = "<path>", lines: list[int] | None = None) -> 
     if back.size:
         i = int(back[0]) + 1
         raise PathError(
-            f"{where(i)}: x_mm {arr[i, 0]:g} is not greater than the previous point's {arr[i - 1, 0]:g}; "
-            "the path must advance along X_B"
+            f"{where(i)}: x_mm is not greater than the previous point's; the path must advance along X_B"
         )
     return arr
 

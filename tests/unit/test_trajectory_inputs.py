@@ -31,17 +31,17 @@ GOOD = "x_mm,z_mm,alpha_deg\n0,0,0\n500,10,0.5\n1000,0,0\n"
         ("", "empty path file"),
         ("# only a comment\n", "empty path file"),
         ("x_mm,z_mm\n0,0\n", "missing column 'alpha_deg'"),
-        ("x_mm,z_mm,alpha_deg,y_mm\n0,0,0,0\n", "unknown column 'y_mm'"),
+        ("x_mm,z_mm,alpha_deg,y_mm\n0,0,0,0\n", ":1: column 4 of 4 is not a known column"),
         ("x_mm,z_mm,z_mm\n0,0,0\n", "missing column"),
-        ("x_mm,z_mm,alpha_deg\n0,0,0\n10,abc,0\n", ":3: z_mm is not a number: 'abc'"),
+        ("x_mm,z_mm,alpha_deg\n0,0,0\n10,abc,0\n", ":3: z_mm is not a number"),
         ("x_mm,z_mm,alpha_deg\n0,0,0\n10,0\n", ":3: expected 3 values, got 2"),
         ("x_mm,z_mm,alpha_deg\n0,0,0\n10,nan,0\n", ":3: z_mm is not finite"),
         ("x_mm,z_mm,alpha_deg\n0,0,0\n", "at least 2 points"),
         (
             "x_mm,z_mm,alpha_deg\n0,0,0\n20,0,0\n10,0,0\n",
-            ":4: x_mm 10 is not greater than the previous point's 20",
+            ":4: x_mm is not greater than the previous point's",
         ),
-        ("x_mm,z_mm,alpha_deg\n0,0,0\n0,1,0\n", ":3: x_mm 0 is not greater"),
+        ("x_mm,z_mm,alpha_deg\n0,0,0\n0,1,0\n", ":3: x_mm is not greater"),
     ],
 )
 def test_malformed_paths_name_the_line_and_column(text, message):

@@ -60,8 +60,8 @@ def cell():
             received[str(sample.key_expr).removeprefix("cell/1/")].append(sample.payload.to_string())
 
     subs = [hub.declare_subscriber("cell/1/**", keep)]
-    queryable = hub.declare_queryable(
-        "cell/1/gateway/cmd/status", lambda q: q.reply(q.key_expr, b'{"ok": true}')
+    queryable = hub.declare_queryable(  # as the daemon's: one queryable for every command key
+        "cell/1/gateway/cmd/**", lambda q: q.reply(q.key_expr, b'{"ok": true}')
     )
     sessions = {role: zenoh.open(zenoh_config(role_config(endpoint, role))) for role in ROLES}
     time.sleep(0.5)  # the declarations reach every session
@@ -91,6 +91,11 @@ def test_only_the_operator_commands(cell):
         for role, session in sessions.items()
     }
     assert answered == {"operator": [True], "vision": [], "laser": [], "monitor": []}
+
+
+def test_a_wildcard_command_query_does_not_pass_the_hub(cell):
+    _, _, _, sessions = cell
+    assert list(sessions["operator"].get("cell/1/gateway/cmd/**", timeout=SETTLE_S)) == []
 
 
 def test_each_role_reads_only_what_it_may(cell):
