@@ -90,7 +90,7 @@ def test_status_from_another_process(daemon):
         ("move", {"pose": [1.0, 2.0, 3.0, 4.0, float("nan")]}, "pose.4"),
         ("move", {"pose": [100.0, 0.0, 900.0, 0.0, 0.0], "speed": 3}, "speed: unknown key"),
         ("move", {"pose": [9000.0, 0.0, 900.0, 0.0, 0.0]}, "X = "),
-        ("start", {"path": "/nonexistent/path.csv"}, "cannot read path file"),
+        ("start", {"path": "/nonexistent/path.csv"}, "job files must lie in"),
         ("resume", {}, "cannot resume in state IDLE"),
         ("reset", {}, "cannot reset in state IDLE"),
     ],
