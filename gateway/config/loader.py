@@ -116,7 +116,7 @@ def describe_validation_error(exc: ValidationError, model: type[BaseModel]) -> s
     errors = exc.errors(include_url=False)
     first = errors[0]
     loc = tuple(first["loc"])
-    key = ".".join(str(p) for p in loc) or "<root>"
+    key = ".".join(_key_part(p) for p in loc) or "<root>"
     kind = first["type"]
     if kind == "missing":
         msg = "required key is missing"
@@ -132,9 +132,21 @@ def describe_validation_error(exc: ValidationError, model: type[BaseModel]) -> s
     else:
         msg = first["msg"].removeprefix("Value error, ")
         if "input" in first and kind.endswith(("_type", "_parsing")):
-            msg += f" (got {first['input']!r})"
+            msg += f" (got {_shortened(repr(first['input']))})"
     more = f" (and {len(errors) - 1} more problem{'s' if len(errors) > 2 else ''})" if len(errors) > 1 else ""
     return f"{key}: {msg}{more}"
+
+
+def _key_part(part) -> str:
+    """A key path element as written, or quoted (and shortened) if it is no plain name: a message
+    about a sender's key stays one short line whatever the key holds."""
+    text = str(part)
+    plain = 0 < len(text) <= 40 and text.isprintable() and not any(c.isspace() for c in text)
+    return text if plain else _shortened(repr(text))
+
+
+def _shortened(text: str, limit: int = 60) -> str:
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _field_names(model: type[BaseModel], loc: tuple) -> list[str]:

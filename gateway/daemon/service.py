@@ -94,7 +94,7 @@ class ZenohService:
         try:
             if verb is None:
                 raise ValueError(
-                    f"{key}: commands are served only on their exact key {self.keys.gateway_cmd('<verb>')}, "
+                    f"{key!r}: commands are served only on their exact key {self.keys.gateway_cmd('<verb>')}, "
                     f"<verb> one of {', '.join(VERBS)}; nothing was run"
                 )
             payload = query.payload.to_bytes() if query.payload is not None else None

@@ -297,6 +297,11 @@ def load_calibration(path: str | Path) -> SensorArray:
     return calibration_from_json(obj, source=str(path))
 
 
+def _is_number(v) -> bool:
+    """A finite JSON number (true and false are not numbers here)."""
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def calibration_from_json(obj, source: str = "calibration") -> SensorArray:
     if not isinstance(obj, dict) or not isinstance(obj.get("sensors"), list):
         raise ValueError(f"{source}: expected an object with a 'sensors' list")
@@ -307,14 +312,14 @@ def calibration_from_json(obj, source: str = "calibration") -> SensorArray:
     for i, s in enumerate(sensors):
         for key, out in rows.items():
             v = s.get(key) if isinstance(s, dict) else None
-            ok = isinstance(v, list) and len(v) == 3 and all(isinstance(c, int | float) for c in v)
-            if not ok or not all(math.isfinite(c) for c in v):
+            if not (isinstance(v, list) and len(v) == 3 and all(_is_number(c) for c in v)):
                 raise ValueError(f"{source}: sensors[{i}].{key} must be 3 finite numbers")
             out.append(v)
     directions = np.array(rows["direction"], float)
     if (np.linalg.norm(directions, axis=1) < 0.5).any():
         raise ValueError(f"{source}: a sensor direction is (near) zero")
     rng = obj.get("range_mm", [80.0, 160.0])
-    if not (isinstance(rng, list) and len(rng) == 2 and all(isinstance(c, int | float) for c in rng)):
-        raise ValueError(f"{source}: range_mm must be [near, far]")
+    numbers = isinstance(rng, list) and len(rng) == 2 and all(_is_number(c) for c in rng)
+    if not (numbers and 0 <= rng[0] < rng[1]):
+        raise ValueError(f"{source}: range_mm must be [near, far], finite, 0 <= near < far")
     return SensorArray(np.array(rows["origin_mm"], float), directions, (float(rng[0]), float(rng[1])))
