@@ -93,8 +93,9 @@ class ZenohService:
         verb = self._verbs.get(key)
         try:
             if verb is None:
+                exact = self.keys.gateway_cmd("<verb>")
                 raise ValueError(
-                    f"{key!r}: commands are served only on their exact key {self.keys.gateway_cmd('<verb>')}, "
+                    f"{key!r}: commands are served only on their exact key {exact}, "
                     f"<verb> one of {', '.join(VERBS)}; nothing was run"
                 )
             payload = query.payload.to_bytes() if query.payload is not None else None
