@@ -19,7 +19,6 @@ import yaml
 
 from gateway.config import PROJECT_CONFIG_DIR, ConfigError, config_from_dict, load_config
 from gateway.daemon.client import DaemonClient, DaemonError
-from gateway.messaging.replay import ReplayGuard
 from gateway.messaging.session import zenoh_config
 from gateway.record import CYCLE_DTYPE, RunRecord, latest_record, read_record
 from tests.unit import test_gateway_zenoh
@@ -156,6 +155,8 @@ def test_a_repeated_vision_pose_is_refused_and_counted(cfg):
 
 
 def test_replay_guard_per_source_and_forgetting():
+    from gateway.messaging.replay import ReplayGuard
+
     now = [0.0]
     guard = ReplayGuard(forget_s=0.5, clock=lambda: now[0])
     assert guard.check("a", 1, 10.0) is None
