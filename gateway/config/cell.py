@@ -21,25 +21,29 @@ from .zenoh import ZenohConfig
 
 
 class CellConfig(Section):
-    """Root of the config file. See README "Configuration" for every key.
+    """Root of the config file: one section per component."""
 
-    cell_id: cell identifier, the `<id>` of the Zenoh key space `cell/<id>/...`.
-    cycle_ms: real-time cycle (SYNC period), ms.
-    """
-
-    cell_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]+$")]
-    cycle_ms: Annotated[float, Field(ge=0.5, le=100.0)] = 2.0
-    kinematics: KinematicsConfig
-    axes: AxesConfig
-    camera: CameraConfig
-    target: TargetConfig
-    laser: LaserConfig
-    can: CanConfig = Field(default_factory=CanConfig)
-    zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
-    trajectory: TrajectoryConfig
-    correction: CorrectionConfig = Field(default_factory=CorrectionConfig)
-    gateway: GatewayConfig = Field(default_factory=GatewayConfig)
-    drives: DrivesConfig = Field(default_factory=DrivesConfig)
+    cell_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]+$")] = Field(
+        description="Cell identifier, the <id> of the Zenoh key space cell/<id>/..."
+    )
+    cycle_ms: Annotated[float, Field(ge=0.5, le=100.0)] = Field(
+        2.0, description="Real-time cycle (the SYNC period), ms."
+    )
+    kinematics: KinematicsConfig = Field(description="Geometry of the pose platform.")
+    axes: AxesConfig = Field(description="The five axes X, Y, B1, B2, C: node ids, scaling, limits.")
+    camera: CameraConfig = Field(description="The camera on the nacelle axis.")
+    target: TargetConfig = Field(description="The concentric-ring target on the engine's front face.")
+    laser: LaserConfig = Field(description="The laser displacement sensors, their calibration and alignment.")
+    can: CanConfig = Field(default_factory=CanConfig, description="The CAN adapter.")
+    zenoh: ZenohConfig = Field(default_factory=ZenohConfig, description="How every process joins Zenoh.")
+    trajectory: TrajectoryConfig = Field(description="The standard path, the nacelle calibration, job files.")
+    correction: CorrectionConfig = Field(
+        default_factory=CorrectionConfig, description="Online correction of the running job from vision."
+    )
+    gateway: GatewayConfig = Field(
+        default_factory=GatewayConfig, description="The daemon: boot, bus budget, loop, supervision, record."
+    )
+    drives: DrivesConfig = Field(default_factory=DrivesConfig, description="The simulated drives.")
 
     _base_dir: Path = PrivateAttr(default_factory=Path.cwd)
 

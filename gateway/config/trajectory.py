@@ -13,32 +13,36 @@ Fraction = Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)]
 
 
 class NacelleConfig(Section):
-    """Calibration A_T_B = [R_Z(beta), (x, y, z)] of the nacelle frame B in the platform frame A (eq. 8).
+    """Calibration A_T_B = [R_Z(beta), (x, y, z)] of the nacelle frame B in the platform frame A (eq. 8)."""
 
-    position_mm: origin of frame B in frame A, mm. beta_deg: rotation of B about Z_A, degrees.
-    """
-
-    position_mm: Annotated[list[Finite], Field(min_length=3, max_length=3)]
-    beta_deg: Finite = 0.0
+    position_mm: Annotated[list[Finite], Field(min_length=3, max_length=3)] = Field(
+        description="Origin of frame B in frame A, mm."
+    )
+    beta_deg: Finite = Field(0.0, description="Rotation of frame B about Z_A, degrees.")
 
 
 class TrajectoryConfig(Section):
-    """Offline trajectory.
+    """Offline trajectory."""
 
-    path: CSV file of the standard path in frame B (relative paths are relative to the config file).
-    corridor_mm: largest distance the target may leave the Cartesian path, mm.
-    velocity_fraction, acceleration_fraction, jerk_fraction: share (0, 1] of each axis's vmax, amax,
-      jmax the offline plan may use; the rest is the authority kept for blending in online corrections.
-    max_duration_s: a plan longer than this is refused (limits too low for the path), s.
-    """
-
-    path: str
-    corridor_mm: PositiveFloat = 0.5
-    nacelle: NacelleConfig
-    velocity_fraction: Fraction = 0.9
-    acceleration_fraction: Fraction = 0.85
-    jerk_fraction: Fraction = 0.85
-    max_duration_s: PositiveFloat = 1800.0
+    path: str = Field(description="CSV file of the standard path in frame B (relative to the config file).")
+    corridor_mm: PositiveFloat = Field(
+        0.5, description="Largest distance the target may leave the Cartesian path, mm."
+    )
+    nacelle: NacelleConfig = Field(description="Calibration of the nacelle frame B in the platform frame A.")
+    velocity_fraction: Fraction = Field(
+        0.9,
+        description="Share (0, 1] of each axis's vmax the offline plan may use; the rest is the authority "
+        "kept for blending in online corrections.",
+    )
+    acceleration_fraction: Fraction = Field(
+        0.85, description="Share (0, 1] of each axis's amax the offline plan may use."
+    )
+    jerk_fraction: Fraction = Field(
+        0.85, description="Share (0, 1] of each axis's jmax the offline plan may use."
+    )
+    max_duration_s: PositiveFloat = Field(
+        1800.0, description="A plan longer than this is refused (limits too low for the path), s."
+    )
     jobs_dir: str | None = Field(
         None,
         description="Directory of the path files a `start` command may name (relative to the config file); "
