@@ -17,23 +17,20 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 
 
 class AxisConfig(Section):
-    """One servo axis. Units are the axis unit (mm or deg), per second for rates.
+    """One servo axis. Units are the axis unit (mm or deg), per second for rates."""
 
-    node_id: CANopen node id of the axis drive (1..127).
-    counts_per_unit: encoder counts per mm or per degree at the load; counts = round(value * counts_per_unit).
-    min, max: software travel limits, axis unit.
-    vmax, amax, jmax: velocity (unit/s), acceleration (unit/s^2) and jerk (unit/s^3) limits.
-    following_error_window: largest allowed |commanded - actual|, axis unit (written to 0x6065).
-    """
-
-    node_id: NodeId
-    counts_per_unit: PositiveFloat
-    min: Finite
-    max: Finite
-    vmax: PositiveFloat
-    amax: PositiveFloat
-    jmax: PositiveFloat
-    following_error_window: PositiveFloat = 1.0
+    node_id: NodeId = Field(description="CANopen node id of the axis drive (1..127).")
+    counts_per_unit: PositiveFloat = Field(
+        description="Encoder counts per mm or per degree at the load: counts = round(value * it)."
+    )
+    min: Finite = Field(description="Lower software travel limit, axis unit.")
+    max: Finite = Field(description="Upper software travel limit, axis unit (> min).")
+    vmax: PositiveFloat = Field(description="Velocity limit, axis unit/s.")
+    amax: PositiveFloat = Field(description="Acceleration limit, axis unit/s^2.")
+    jmax: PositiveFloat = Field(description="Jerk limit, axis unit/s^3.")
+    following_error_window: PositiveFloat = Field(
+        1.0, description="Largest allowed |commanded - actual|, axis unit (written to 0x6065)."
+    )
 
     @field_validator("max")
     @classmethod
@@ -47,11 +44,11 @@ class AxisConfig(Section):
 class AxesConfig(Section):
     """The five axes, each required."""
 
-    X: AxisConfig
-    Y: AxisConfig
-    B1: AxisConfig
-    B2: AxisConfig
-    C: AxisConfig
+    X: AxisConfig = Field(description="X translation, mm.")
+    Y: AxisConfig = Field(description="Y translation, mm.")
+    B1: AxisConfig = Field(description="Slider of the rear support A1's scissor, mm.")
+    B2: AxisConfig = Field(description="Slider of the front support A2's scissor, mm.")
+    C: AxisConfig = Field(description="Turntable, deg.")
 
     def __getitem__(self, name: str) -> AxisConfig:
         if name not in AXIS_NAMES:

@@ -13,16 +13,23 @@ BUS_INTERFACES: tuple[str, ...] = get_args(Interface)
 
 
 class CanConfig(Section):
-    """python-can bus parameters.
+    """python-can bus parameters."""
 
-    interface: python-can interface name: "virtual" (in-process, the embedded default),
-      "socketcan" (Linux SocketCAN, e.g. vcan0 or can0), or "udp_multicast" (between processes on
-      a host without SocketCAN; only inside a loopback-only network namespace, see gateway.canbus).
-    channel: channel name ("vcan0", "can0", any name for "virtual", an IPv4 multicast group such
-      as "239.74.163.2" for "udp_multicast").
-    bitrate: nominal bit rate, bit/s (used for the bus-load budget; SocketCAN sets it with `ip link`).
-    """
+    interface: Interface = Field(
+        "virtual",
+        description='python-can interface: "virtual" (in-process, the embedded default), "socketcan" (Linux '
+        'SocketCAN, e.g. vcan0 or can0) or "udp_multicast" (between processes on a host without SocketCAN; '
+        "only inside a loopback-only network namespace, see gateway.canbus).",
+    )
+    channel: str = Field(
+        "cellgate",
+        description='Channel: "vcan0", "can0", any name for "virtual", an IPv4 multicast group such as '
+        '"239.74.163.2" for "udp_multicast".',
+    )
+    bitrate: Annotated[int, Field(ge=10_000, le=1_000_000)] = Field(
+        1_000_000,
+        description="Nominal bit rate, bit/s (for the bus-load budget; SocketCAN sets it with `ip link`).",
+    )
 
-    interface: Interface = "virtual"
-    channel: str = "cellgate"
-    bitrate: Annotated[int, Field(ge=10_000, le=1_000_000)] = 1_000_000
+
+bitrate: Annotated[int, Field(ge=10_000, le=1_000_000)] = 1_000_000

@@ -2,24 +2,22 @@
 
 from __future__ import annotations
 
-from pydantic import model_validator
+from pydantic import Field, model_validator
 
 from .base import PositiveFloat, Section, Vec3
 
 
 class KinematicsConfig(Section):
-    """Geometry of the 5-axis pose platform (BRIEF section 2, paper 000 section 1).
+    """Geometry of the 5-axis pose platform (BRIEF section 2, paper 000 section 1)."""
 
-    L_mm: short link length L (the long link is 2L), mm.
-    B0_mm: horizontal distance from a slider's home to its short link's fixed pivot, mm.
-    S_mm: horizontal distance between the supports A1 (rear) and A2 (front), mm.
-    tool_offset_mm: target centre in the turntable frame [tx, ty, tz], mm.
-    """
-
-    L_mm: PositiveFloat
-    B0_mm: PositiveFloat
-    S_mm: PositiveFloat
-    tool_offset_mm: Vec3
+    L_mm: PositiveFloat = Field(description="Short link length L (the long link is 2L), mm.")
+    B0_mm: PositiveFloat = Field(
+        description="Horizontal distance from a slider's home to its short link's fixed pivot, mm (< 2 L)."
+    )
+    S_mm: PositiveFloat = Field(
+        description="Horizontal distance between the supports A1 (rear) and A2 (front), mm."
+    )
+    tool_offset_mm: Vec3 = Field(description="Target centre in the turntable frame [tx, ty, tz], mm.")
 
     @model_validator(mode="after")
     def _b0_inside_reach(self) -> KinematicsConfig:
