@@ -12,38 +12,42 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 
 
 class CameraConfig(Section):
-    """Pinhole camera on the nacelle axis (BRIEF section 5).
+    """Pinhole camera on the nacelle axis (BRIEF section 5)."""
 
-    fx, fy: focal lengths, px. cx, cy: principal point, px. width, height: image size, px.
-    distance_mm: camera position on the nacelle axis, x in frame B, mm (it looks along -X_B).
-    distortion: optional OpenCV distortion coefficients [k1, k2, p1, p2, k3].
-    rate_hz: frame rate of the (simulated) camera, frames/s; the service must keep up with it.
-    encoding: how the simulator sends frames on `camera/image`: "mono8" (raw bytes) or "png".
-    full_solve_every: the service re-runs the full solve (detection, ellipses, low-rank) every this
-      many frames and whenever tracking is lost; in between it tracks from the previous frame.
-    """
-
-    fx: PositiveFloat
-    fy: PositiveFloat
-    cx: Finite
-    cy: Finite
-    width: Annotated[int, Field(ge=16, le=20000)]
-    height: Annotated[int, Field(ge=16, le=20000)]
-    distance_mm: PositiveFloat
-    distortion: Annotated[list[Finite], Field(min_length=4, max_length=8)] | None = None
-    rate_hz: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False)] = 10.0
-    encoding: Literal["mono8", "png"] = "mono8"
-    full_solve_every: Annotated[int, Field(ge=1, le=100000)] = 50
+    fx: PositiveFloat = Field(description="Focal length along x, px.")
+    fy: PositiveFloat = Field(description="Focal length along y, px.")
+    cx: Finite = Field(description="Principal point x, px.")
+    cy: Finite = Field(description="Principal point y, px.")
+    width: Annotated[int, Field(ge=16, le=20000)] = Field(description="Image width, px.")
+    height: Annotated[int, Field(ge=16, le=20000)] = Field(description="Image height, px.")
+    distance_mm: PositiveFloat = Field(
+        description="Camera position on the nacelle axis, x in frame B, mm (it looks along -X_B)."
+    )
+    distortion: Annotated[list[Finite], Field(min_length=4, max_length=8)] | None = Field(
+        None, description="Optional OpenCV distortion coefficients [k1, k2, p1, p2, k3]."
+    )
+    rate_hz: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False)] = Field(
+        10.0, description="Frame rate of the (simulated) camera, frames/s; the service must keep up with it."
+    )
+    encoding: Literal["mono8", "png"] = Field(
+        "mono8", description='How the simulator sends frames on camera/image: "mono8" (raw bytes) or "png".'
+    )
+    full_solve_every: Annotated[int, Field(ge=1, le=100000)] = Field(
+        50,
+        description="The service re-runs the full solve (detection, ellipses, low-rank) every this many "
+        "frames "
+        "and whenever tracking is lost; in between it tracks from the previous frame.",
+    )
 
 
 class TargetConfig(Section):
-    """Concentric-ring target on the engine's front face.
+    """Concentric-ring target on the engine's front face."""
 
-    ring_edges_mm: increasing radii (mm), an odd number, where the rings change colour. The band
-    r(k-1)..r(k) (r0 = 0) is black for odd k, white for even k; the plate is white to 1.2 * r_last.
-    """
-
-    ring_edges_mm: Annotated[list[PositiveFloat], Field(min_length=1)]
+    ring_edges_mm: Annotated[list[PositiveFloat], Field(min_length=1)] = Field(
+        description="Increasing radii (mm), an odd number, where the rings change colour: the band "
+        "r(k-1)..r(k) "
+        "(r0 = 0) is black for odd k, white for even k; the plate is white to 1.2 * r_last."
+    )
 
     @field_validator("ring_edges_mm")
     @classmethod
