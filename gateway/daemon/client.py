@@ -4,16 +4,14 @@ from __future__ import annotations
 
 import contextlib
 import json
-import socket
 import threading
 import time
 import uuid
 
 from gateway.config import CellConfig
-from gateway.config.zenoh import endpoint_host
 from gateway.messaging import KeySpace, MessageError, decode, open_session
 from gateway.messaging.gateway import CommandReply, GatewayStatus
-from gateway.messaging.session import credentials_of
+from gateway.messaging.session import HubUnreachable
 
 
 class DaemonError(ValueError):
@@ -28,10 +26,8 @@ class DaemonClient:
         self.keys = KeySpace(cfg.cell_id)
         try:
             self.session = open_session(cfg)
-        except Exception as exc:  # zenoh.ZError: a client-mode session that could not join the hub
-            if type(exc).__name__ != "ZError":
-                raise
-            raise DaemonError(why_not_connected(cfg)) from None
+        except HubUnreachable as exc:
+            raise DaemonError(str(exc)) from None
         self._seq = 0
 
     def __enter__(self) -> DaemonClient:
@@ -95,19 +91,3 @@ class DaemonClient:
             return got[0]
         finally:
             sub.undeclare()
-
-
-def why_not_connected(cfg: CellConfig) -> str:
-    """One line on why a session could not join the hub: nothing listens, or the hub refused us."""
-    endpoint = cfg.zenoh.endpoint
-    port = int(endpoint.rsplit(":", 1)[1])
-    try:
-        socket.create_connection((endpoint_host(endpoint), port), timeout=1.0).close()
-    except OSError:
-        return f"no gateway daemon listening at {endpoint} (is `cellgate run` running?)"
-    creds = credentials_of(cfg)
-    user = f"user {creds[0]!r}" if creds else "no user (zenoh.credentials_file is not set)"
-    return (
-        f"the gateway daemon at {endpoint} refused this session: authentication failed for {user}; "
-        "check the credentials against the daemon's users"
-    )

@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 from pathlib import Path
 
 from gateway.config import CellConfig, ConfigError
-from gateway.config.zenoh import CREDENTIALS_ENV
+from gateway.config.zenoh import CREDENTIALS_ENV, endpoint_host
 
 PATH_KEYS = (
     "transport/auth/usrpwd/dictionary_file",
@@ -110,8 +111,39 @@ def zenoh_config(cfg: CellConfig, hub: bool = False):
     return conf
 
 
+class HubUnreachable(ConnectionError):
+    """The hub cannot listen, or a client-mode session could not join it; one line saying why."""
+
+
 def open_session(cfg: CellConfig, hub: bool = False):
-    """Open a Zenoh session for this cell (see zenoh_config)."""
+    """Open a Zenoh session for this cell (see zenoh_config).
+
+    A client-mode session needs the hub at once: HubUnreachable (one line: nothing listens, or the
+    hub refused the credentials) if it cannot join. A peer-mode session keeps trying in the background.
+    """
     import zenoh
 
-    return zenoh.open(zenoh_config(cfg, hub=hub))
+    conf = zenoh_config(cfg, hub=hub)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        if hub:
+            reason = str(exc).strip().splitlines()[0].split(" at /")[0] if str(exc).strip() else "ZError"
+            raise HubUnreachable(f"cannot listen on {cfg.zenoh.endpoint}: {reason}") from None
+        raise HubUnreachable(why_not_connected(cfg)) from None
+
+
+def why_not_connected(cfg: CellConfig) -> str:
+    """One line on why a session could not join the hub: nothing listens, or the hub refused us."""
+    endpoint = cfg.zenoh.endpoint
+    port = int(endpoint.rsplit(":", 1)[1])
+    try:
+        socket.create_connection((endpoint_host(endpoint), port), timeout=1.0).close()
+    except OSError:
+        return f"no gateway daemon listening at {endpoint} (is `cellgate run` running?)"
+    creds = credentials_of(cfg)
+    user = f"user {creds[0]!r}" if creds else "no user (zenoh.credentials_file is not set)"
+    return (
+        f"the gateway daemon at {endpoint} refused this session: authentication failed for {user}; "
+        "check the credentials against the daemon's users"
+    )
