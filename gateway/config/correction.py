@@ -10,43 +10,53 @@ from .base import PositiveFloat, Section
 
 
 class CorrectionConfig(Section):
-    """Online correction from the fused nacelle estimate (gateway.estimator), and the final alignment.
+    """Online correction from the fused nacelle estimate (gateway.estimator), and the final alignment."""
 
-    threshold_mm, threshold_deg: a correction goes out when the estimate would move the path's end
-      by at least one of these.
-    max_step_mm, max_step_deg: largest correction step (about the current target).
-    max_total_mm, max_total_deg: largest accumulated correction.
-    max_age_s: measurements older than this (by their stamp) are rejected as stale.
-    max_future_s: measurements stamped further than this after "now" are rejected (clock trouble), s.
-    max_jump_mm, max_jump_deg: a measurement this far from where the plan believes the target is
-      implausible (a wrong detection) and rejected before it reaches the estimator.
-    prior_mm, prior_deg: 1-sigma of the calibration itself (the estimator's prior on the nacelle).
-    outlier_p: a measurement whose innovation has a chi-square probability below this against the
-      estimate is an outlier and refused.
-    min_poses: agreeing measurements needed before the estimate steers the plan.
-    final_align: after the path, align once at rest (average the poses of a dwell, correct with a
-      small jerk-limited move, repeat).
-    final_mm, final_deg: the final alignment stops when the target is within these of the goal.
-    final_dwell_s: how long each dwell of the final alignment collects poses, s.
-    final_max_moves: most moves of the final alignment.
-    """
-
-    threshold_mm: PositiveFloat = 0.05
-    threshold_deg: PositiveFloat = 0.005
-    max_step_mm: PositiveFloat = 5.0
-    max_step_deg: PositiveFloat = 0.5
-    max_total_mm: PositiveFloat = 15.0
-    max_total_deg: PositiveFloat = 1.0
-    max_age_s: PositiveFloat = 0.5
-    max_future_s: PositiveFloat = 0.05
-    max_jump_mm: PositiveFloat = 25.0
-    max_jump_deg: PositiveFloat = 2.0
-    prior_mm: PositiveFloat = 10.0
-    prior_deg: PositiveFloat = 1.0
-    outlier_p: Annotated[float, Field(gt=0, lt=0.5)] = 0.001
-    min_poses: Annotated[int, Field(ge=1, le=100)] = 3
-    final_align: bool = True
-    final_mm: PositiveFloat = 0.1
-    final_deg: PositiveFloat = 0.01
-    final_dwell_s: PositiveFloat = 1.0
-    final_max_moves: Annotated[int, Field(ge=0, le=20)] = 3
+    threshold_mm: PositiveFloat = Field(
+        0.05, description="A correction goes out when the estimate would move the path's end this far, mm."
+    )
+    threshold_deg: PositiveFloat = Field(0.005, description="... or turn the path's end by this much, deg.")
+    max_step_mm: PositiveFloat = Field(
+        5.0, description="Largest correction step (about the current target), mm."
+    )
+    max_step_deg: PositiveFloat = Field(0.5, description="Largest correction step in angle, deg.")
+    max_total_mm: PositiveFloat = Field(15.0, description="Largest accumulated position correction, mm.")
+    max_total_deg: PositiveFloat = Field(1.0, description="Largest accumulated angle correction, deg.")
+    max_age_s: PositiveFloat = Field(
+        0.5, description="Measurements older than this (by their stamp) are rejected as stale, s."
+    )
+    max_future_s: PositiveFloat = Field(
+        0.05, description="Measurements stamped further than this after now are rejected (clock trouble), s."
+    )
+    max_jump_mm: PositiveFloat = Field(
+        25.0,
+        description="A measurement this far from where the plan believed the target is implausible (a wrong "
+        "detection) and rejected before it reaches the estimator, mm.",
+    )
+    max_jump_deg: PositiveFloat = Field(2.0, description="The same in angle, deg.")
+    prior_mm: PositiveFloat = Field(
+        10.0,
+        description="1 sigma of the calibration itself: the estimator's prior on the nacelle position, mm.",
+    )
+    prior_deg: PositiveFloat = Field(1.0, description="1 sigma of the calibration's pitch and yaw, deg.")
+    outlier_p: Annotated[float, Field(gt=0, lt=0.5)] = Field(
+        0.001,
+        description="A measurement whose innovation has a chi-square probability below this against the "
+        "estimate is an outlier and refused.",
+    )
+    min_poses: Annotated[int, Field(ge=1, le=100)] = Field(
+        3, description="Agreeing measurements needed before the estimate steers the plan."
+    )
+    final_align: bool = Field(
+        True,
+        description="After the path, align once at rest: average the poses of a dwell, correct with a small "
+        "jerk-limited move, repeat.",
+    )
+    final_mm: PositiveFloat = Field(0.1, description="The final alignment stops within this of the goal, mm.")
+    final_deg: PositiveFloat = Field(0.01, description="... and within this angle of it, deg.")
+    final_dwell_s: PositiveFloat = Field(
+        1.0, description="How long each dwell of the final alignment lasts, s."
+    )
+    final_max_moves: Annotated[int, Field(ge=0, le=20)] = Field(
+        3, description="Most moves of the final alignment."
+    )

@@ -6,10 +6,12 @@ import contextlib
 import json
 import threading
 import time
+import uuid
 
 from gateway.config import CellConfig
 from gateway.messaging import KeySpace, MessageError, decode, open_session
 from gateway.messaging.gateway import CommandReply, GatewayStatus
+from gateway.messaging.session import HubUnreachable
 
 
 class DaemonError(ValueError):
@@ -22,7 +24,10 @@ class DaemonClient:
     def __init__(self, cfg: CellConfig):
         self.cfg = cfg
         self.keys = KeySpace(cfg.cell_id)
-        self.session = open_session(cfg)
+        try:
+            self.session = open_session(cfg)
+        except HubUnreachable as exc:
+            raise DaemonError(str(exc)) from None
         self._seq = 0
 
     def __enter__(self) -> DaemonClient:
@@ -34,10 +39,15 @@ class DaemonClient:
     def close(self) -> None:
         self.session.close()
 
-    def command(self, verb: str, timeout: float = 60.0, **args) -> dict:
-        """Send a command; its result object, or DaemonError with the daemon's one-line reason."""
+    def command(self, verb: str, timeout: float = 60.0, request_id: str | None = None, **args) -> dict:
+        """Send a command; its result object, or DaemonError with the daemon's one-line reason.
+
+        Every command carries a request id (a fresh one unless given): the daemon runs a request
+        once and answers a repeat of it (a retry after a lost answer) with the first answer.
+        """
         self._seq += 1
-        payload = json.dumps({"stamp": time.time(), "seq": self._seq, **args}, allow_nan=False)
+        request = {"stamp": time.time(), "seq": self._seq, "request_id": request_id or uuid.uuid4().hex}
+        payload = json.dumps({**request, **args}, allow_nan=False)
         replies = self.session.get(self.keys.gateway_cmd(verb), payload=payload, timeout=timeout)
         for reply in replies:
             sample = reply.ok if reply.ok is not None else reply.err

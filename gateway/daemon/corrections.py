@@ -43,6 +43,7 @@ from gateway.correction import (
 )
 from gateway.estimator import NacelleEstimator
 from gateway.messaging import KeySpace, MessageError, decode
+from gateway.messaging.replay import ReplayGuard
 from gateway.states import LoopState as S
 from gateway.trajectory import TrajectoryError, plan_move, replan
 from gateway.trajectory.path import nacelle_transform, pose_transforms
@@ -131,7 +132,8 @@ class Corrector:
 
     def status(self) -> dict:
         with self._lock:
-            out = {k: self.counts.get(k, 0) for k in ("applied", "rejected", "invalid", "skipped", "fused")}
+            kinds = ("applied", "rejected", "invalid", "replayed", "skipped", "fused")
+            out = {k: self.counts.get(k, 0) for k in kinds}
             out["last_reason"] = self.last_reason
             out["by_reason"] = dict(self.reasons)
             est = self.estimator
@@ -145,12 +147,17 @@ class Corrector:
             out["final"] = dict(self.final) if self.final else None
             return out
 
+    def refuse(self, kind: str, reason: str) -> None:
+        """Count a pose refused before it reached `handle` (undecodable, replayed)."""
+        with self._lock:
+            self._count(kind, reason)
+
     # -- bookkeeping ------------------------------------------------------------------------------
     def _count(self, kind: str, reason: str) -> None:
         self.counts[kind] += 1
         self.reasons[reason.split(":")[0]] += 1
         self.last_reason = reason
-        if kind == "invalid":
+        if kind in ("invalid", "replayed"):
             log.warning("vision pose refused", extra={"fields": {"reason": reason}})
 
     def _track(self, now: float) -> None:
@@ -302,6 +309,8 @@ class CorrectionWorker:
         self.model = VisionPose
         self.tick_s = tick_s
         self._latest = None
+        c = corrector.cfg.correction
+        self._replay = ReplayGuard(forget_s=c.max_age_s + c.max_future_s)  # gateway.messaging.replay
         self._wake = threading.Condition()
         self._stop = False
         keys = KeySpace(corrector.cfg.cell_id)
@@ -313,8 +322,10 @@ class CorrectionWorker:
         try:
             pose = decode(self.model, sample.payload.to_bytes())
         except MessageError as exc:
-            with self.corrector._lock:
-                self.corrector._count("invalid", str(exc))
+            self.corrector.refuse("invalid", str(exc))
+            return
+        if refusal := self._replay.check(ReplayGuard.source_of(sample), pose.seq, pose.stamp):
+            self.corrector.refuse("replayed", refusal)
             return
         with self._wake:
             self._latest = pose

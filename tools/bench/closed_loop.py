@@ -21,9 +21,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from drives.plant import CalibrationError  # noqa: E402
-from gateway.config import load_config  # noqa: E402
-from tools.demo.simtime import run_sim  # noqa: E402
+from drives.plant import CalibrationError
+from gateway.config import load_config
+from tools.demo.simtime import run_sim
 
 
 def main(argv: list[str] | None = None) -> int:
