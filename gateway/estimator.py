@@ -24,7 +24,6 @@ Pure math: no clock, no Zenoh, no CAN.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,7 +35,7 @@ from gateway.trajectory.path import homogeneous
 DOF = 5
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Observation:
     """One vision pose against the pose the plan commanded at its stamp."""
 
@@ -133,7 +132,7 @@ class NacelleEstimator:
         self.observations.append(obs)
         self._fit()
         dropped = self._drop_outliers()
-        if obs not in self.observations:
+        if not any(o is obs for o in self.observations):
             return dropped
         return None
 
@@ -197,9 +196,3 @@ def default_sigma(range_mm: float) -> np.ndarray:
     """
     k = max(range_mm, 300.0) / 1000.0
     return np.array([0.01 * k * k, 0.01 * k * k, 0.06 * k * k, 0.03 * k * k, 0.03 * k * k])
-
-
-def angle_between(T: np.ndarray, point: np.ndarray) -> tuple[float, float]:
-    """How far a rigid transform T moves `point` (mm) and by what angle it turns (deg)."""
-    moved = float(np.linalg.norm(T[:3, :3] @ point + T[:3, 3] - point))
-    return moved, math.degrees(np.linalg.norm(Rotation.from_matrix(T[:3, :3]).as_rotvec()))

@@ -9,8 +9,8 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import threading
 import time
+from collections import Counter
 from types import SimpleNamespace
 
 import numpy as np
@@ -139,10 +139,15 @@ class _Sample:
 def test_a_repeated_vision_pose_is_refused_and_counted(cfg):
     from gateway.daemon.corrections import CorrectionWorker
 
-    loop = SimpleNamespace(lock=threading.Lock(), state="IDLE", playback=None, job=None, pending=None)
-    gw = SimpleNamespace(cfg=cfg, loop=loop, corrections={"applied": 0, "rejected": 0, "skipped": 0})
+    seen = Counter()
+    corrector = SimpleNamespace(
+        cfg=cfg,
+        refuse=lambda kind, reason: seen.update([kind]),
+        handle=lambda message, now: seen.update(["handled"]),
+        tick=lambda now: None,
+    )
     session = SimpleNamespace(declare_subscriber=lambda key, cb: SimpleNamespace(undeclare=lambda: None))
-    worker = CorrectionWorker(gw, session)
+    worker = CorrectionWorker(corrector, session)
     pose = {"stamp": time.time(), "seq": 7, "position_mm": [0.0, -15.0, 0.0], "rpy_deg": [None, 0.0, 0.0]}
     payload = json.dumps({**pose, "valid": True, "stage": "track"}).encode()
     try:
@@ -151,7 +156,7 @@ def test_a_repeated_vision_pose_is_refused_and_counted(cfg):
         time.sleep(0.1)
     finally:
         worker.close()
-    assert gw.corrections["replayed"] == 4 and gw.corrections["skipped"] == 1
+    assert seen["replayed"] == 4 and seen["handled"] == 1
 
 
 def test_replay_guard_per_source_and_forgetting():
