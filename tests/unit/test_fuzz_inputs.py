@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import json
 import math
-import threading
 import time
+from collections import Counter
 from types import SimpleNamespace
 
 import numpy as np
@@ -183,11 +183,16 @@ def test_a_command_runs_only_on_its_exact_key_with_a_valid_request(service, key,
 def worker(cfg):
     from gateway.daemon.corrections import CorrectionWorker
 
-    loop = SimpleNamespace(lock=threading.Lock(), state="IDLE", playback=None, job=None, pending=None)
-    gw = SimpleNamespace(cfg=cfg, loop=loop, corrections={})
+    counts = Counter()
+    corrector = SimpleNamespace(
+        cfg=cfg,
+        refuse=lambda kind, reason: counts.update([kind]),
+        handle=lambda message, now: counts.update(["handled"]),
+        tick=lambda now: None,
+    )
     session = SimpleNamespace(declare_subscriber=lambda key, cb: SimpleNamespace(undeclare=lambda: None))
-    w = CorrectionWorker(gw, session)
-    yield w, gw.corrections
+    w = CorrectionWorker(corrector, session)
+    yield w, counts
     w.close()
 
 
