@@ -33,6 +33,7 @@ laser:
   range_mm: [80.0, 160.0]
   calibration: laser_cal.json # example from 30 simulated poses (cellgate laser calibrate)
   standoff_mm: 85.0
+  validity: {max_residual_mm: 0.02, min_radius_mm: 2000.0}   # residual beyond what R >= 2000 skin gives
   tool_in_A: {position_mm: [1585.0, 0.0, 900.0], rpy_deg: [0.0, -90.0, 0.0]}   # drill along -X_A
   sensors:                    # nominal layout in the tool frame; beams converge at (0, 0, 120)
     - {origin_mm: [40.0, 0.0, 0.0], direction: [-0.316228, 0.0, 0.948683]}

@@ -51,12 +51,18 @@ class PanelConfig(Section):
 class NormalValidityConfig(Section):
     """When a measured normal is refused.
 
-    max_residual_mm: largest RMS distance of the spots from the fitted model (plane or curved), mm;
-      above it a beam hit a hole, a fastener head or the panel is more curved than the model.
+    max_residual_mm: largest RMS distance of the spots from the fitted model (plane or curved), mm,
+      beyond what a panel of `min_radius_mm` explains; above it a beam hit a hole or a fastener head,
+      or the panel is more curved than allowed.
+    min_radius_mm: smallest radius of curvature of the panels (cylinders, spheres, either sign), mm:
+      the plane residual such a panel gives at the measured spot pattern is allowed on top of
+      `max_residual_mm` (R2000 is ordinary fuselage skin). Only the plane-residual check uses it;
+      method `radius` checks its own model's residual.
     max_tilt_deg: largest tilt between +Z_tool and the normal that is still trusted, degrees.
     """
 
     max_residual_mm: PositiveFloat = 0.02
+    min_radius_mm: PositiveFloat = 2000.0
     max_tilt_deg: PositiveFloat = 15.0
 
 

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from gateway.config.laser import PanelConfig
 from gateway.messaging import MessageError, decode, encode
 from gateway.messaging.laser import LaserNormal, LaserRaw
-from vision.laser.normal import NormalEstimator, fit_plane, tilt_deg
+from vision.laser.normal import NormalEstimator, curvature_residual, fit_plane, tilt_deg
 from vision.laser.sensors import SimulatedSensors
 from vision.laser.service import normal_message, raw_message
 from vision.laser.surfaces import Feature, Surface, facing_pose
@@ -88,6 +89,62 @@ def test_spike_on_fastener_head_is_flagged(sim):
     assert ok.valid and ok.reason == "ok" and ok.residual_mm < 1e-6
 
 
+@pytest.mark.parametrize("shape", ["sphere", "cylinder"])
+@pytest.mark.parametrize("radius", [2000.0, -2000.0])
+def test_ordinary_skin_is_valid_with_the_shipped_config(cfg, sim, shape, radius):
+    """R2000 (either sign, any cylinder axis, tilts to 10 deg) passes the plane residual check."""
+    rng = np.random.default_rng(1)
+    noisy = SimulatedSensors(sim.truth, noise_mm=0.001, rng=rng)
+    estimator = NormalEstimator.from_config(cfg.laser, sim.truth)
+    errors = []
+    for tilt, az in TILTS:
+        for turn in (0.0, 35.0, 90.0):
+            rot, t = facing_pose(85.0, tilt, az)
+            rot = rot * Rotation.from_euler("z", turn, degrees=True)
+            surf = getattr(Surface, shape)(radius, rotation=rot, translation=t)
+            est = estimator.estimate(noisy.read(surf))
+            assert est.valid, est.reason
+            truth = surf.normal_at(surf.drill_point())
+            errors.append(np.degrees(np.arccos(min(1.0, est.normal @ truth))))
+    # The plane's normal belongs where the spots are centred, ~1 mm off the drilling point at 10 deg.
+    assert np.sqrt(np.mean(np.square(errors))) < 0.05 and max(errors) < 0.08
+
+
+def test_curvature_residual_is_the_worst_case_of_a_panel():
+    """The allowance bounds (and for the worst cylinder attains) the plane residual at radius R."""
+    spots = np.array([[11.0, 0.3, 0.0], [0.2, 12.0, 0.0], [-12.5, 0.0, 0.0], [0.0, -11.5, 0.0]])
+    m, n = spots.mean(axis=0), np.array([0.0, 0.0, -1.0])
+    allowed = curvature_residual(spots, m, n) / 1000.0
+    worst = 0.0
+    for angle in np.linspace(0.0, np.pi, 181):
+        for sign in (1.0, -1.0):
+            a = np.array([np.cos(angle), np.sin(angle)])
+            bent = spots.copy()
+            bent[:, 2] = sign * 0.5 * ((spots[:, :2] @ a) ** 2) / 1000.0  # cylinder R1000
+            rms = np.sqrt(fit_plane(bent)[2][0] / 4)
+            assert rms <= allowed * (1 + 1e-3)
+            worst = max(worst, rms)
+    assert worst > 0.98 * allowed
+
+
+def test_refusal_names_curvature_or_an_outlying_spot(cfg, sim):
+    estimator = NormalEstimator.from_config(cfg.laser, sim.truth)
+    rot, t = facing_pose(85.0, 3.0, 20.0)
+    tight = estimator.estimate(
+        SimulatedSensors(sim.truth).read(Surface.cylinder(600.0, rotation=rot, translation=t))
+    )
+    assert (
+        not tight.valid
+        and "likely curvature" in tight.reason
+        and "laser.validity.min_radius_mm" in tight.reason
+    )
+    surf = Surface.plate(rotation=rot, translation=t)
+    spots = sim.truth.spots(SimulatedSensors(sim.truth).read(surf))
+    head = surf.with_features(Feature(tuple(surf.to_local(spots[1])), 2.0, "head", 1.0))
+    spike = estimator.estimate(SimulatedSensors(sim.truth).read(head))
+    assert not spike.valid and "likely an outlying spot" in spike.reason
+
+
 def test_hole_and_out_of_range_are_flagged(sim):
     surf, _ = _panel("plate", None, 0.0, 0.0)
     spots = sim.truth.spots(SimulatedSensors(sim.truth).read(surf))
@@ -97,7 +154,8 @@ def test_hole_and_out_of_range_are_flagged(sim):
     readings = SimulatedSensors(sim.truth).read(surf)
     readings[0] = 170.0
     est = NormalEstimator(sim.truth).estimate(readings)
-    assert not est.valid and est.reason == "sensor 1: reading 170 mm is outside the range 80-160 mm"
+    assert not est.valid and est.reason.startswith("sensor 1: reading 170 mm is outside the range 80-160 mm")
+    assert "laser.standoff_mm" in est.reason
     est = NormalEstimator(sim.truth).estimate(readings[:3])
     assert not est.valid and "expected 4 readings" in est.reason
 

@@ -16,9 +16,11 @@ Methods (all give the normal in the tool frame, oriented toward the tool: n_z < 
 
 The drilling point is where the tool axis (+Z_tool from the tool origin) meets the fitted surface.
 The plane residual (RMS distance of the spots from the LS plane) is always reported: it flags
-curvature, holes and fastener heads. The estimate is refused (valid false, with the reason) for a
-missing or out-of-range reading, a degenerate spot pattern, a residual above the limit, an
-implausible fitted curvature or a tilt beyond the limit.
+curvature, holes and fastener heads. The residual a panel of `validity.min_radius_mm` gives at the
+measured spot pattern (`curvature_residual`) is allowed on top of `validity.max_residual_mm`, and a
+refusal says whether curvature or one outlying spot explains the residual better. The estimate is
+refused (valid false, with the reason) for a missing or out-of-range reading, a degenerate spot
+pattern, a residual above the limit, an implausible fitted curvature or a tilt beyond the limit.
 """
 
 from __future__ import annotations
@@ -35,6 +37,9 @@ from .sensors import SensorArray
 METHODS = ("plane", "mls", "quadric", "radius")
 _MIN_RADIUS_MM = 20.0  # a fitted radius below this is a spike, not an aircraft panel
 _RIDGE = 1e-2  # tiny: only picks the least-norm curvature, never biases what the spots determine
+# Four spots cannot tell curvature from one raised spot; a residual that would need a panel tighter
+# than this (aircraft skin this sensor head measures is flatter) is blamed on one spot.
+_PLAUSIBLE_RADIUS_MM = 300.0
 
 
 @dataclass(frozen=True)
@@ -91,6 +96,30 @@ def axis_hit(normal, point) -> np.ndarray:
     return np.array([0.0, 0.0, float(normal @ point) / normal[2]])
 
 
+def curvature_residual(spots, centroid, normal) -> float:
+    """RMS plane residual (mm) the spots would show on a panel of curvature 1/mm (radius 1 mm).
+
+    Scale it by 1/R for a panel of radius R. In the plane's frame a panel is z = x^T K x / 2; the
+    plane fit removes [1, x, y], so the residual is W^T h with W the null space of those columns:
+    for each null vector w, w.h = tr(K M) / 2 with M = sum w_i x_i x_i^T. Over cylinders and
+    spheres of either sign (0 <= K <= k I, or -k I <= K <= 0) its largest value is k/2 times the
+    sum of M's positive (or negative) eigenvalues.
+    """
+    e1 = np.cross([0.0, 1.0, 0.0], normal)
+    if np.linalg.norm(e1) < 1e-6:
+        e1 = np.cross([1.0, 0.0, 0.0], normal)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(normal, e1)
+    xy = (np.asarray(spots, float) - centroid) @ np.stack([e1, e2]).T
+    a = np.column_stack([np.ones(len(xy)), xy])
+    null = np.linalg.svd(a, full_matrices=True)[0][:, 3:]
+    worst = []
+    for w in null.T:
+        eig = np.linalg.eigvalsh(np.einsum("i,ij,ik->jk", w, xy, xy))
+        worst.append(0.5 * max(eig[eig > 0].sum(), -eig[eig < 0].sum()))
+    return float(np.sqrt(np.sum(np.square(worst)) / len(xy)))
+
+
 class NormalEstimator:
     """Readings (4,) -> NormalEstimate, for a calibrated sensor array and one method."""
 
@@ -129,7 +158,8 @@ class NormalEstimator:
                 return self._refuse(f"sensor {i + 1}: no reading (out of range or no return)")
             if not near <= v <= far:
                 return self._refuse(
-                    f"sensor {i + 1}: reading {v:g} mm is outside the range {near:g}-{far:g} mm"
+                    f"sensor {i + 1}: reading {v:g} mm is outside the range {near:g}-{far:g} mm: "
+                    "bring the panel to the working stand-off (laser.standoff_mm, laser.range_mm)"
                 )
         spots = self.sensors.spots(r)
         m, n, evals = fit_plane(spots)
@@ -159,21 +189,9 @@ class NormalEstimator:
                     point,
                     spots,
                 )
-        limit = self.validity.max_residual_mm
-        # Only the known-radius model leaves a spare degree of freedom to check against; the quadric
-        # uses it up and the MLS weights only shift it, so those are checked by the plane residual.
-        what, value = ("curved-model", model_rms) if self.method == "radius" else ("plane", plane_rms)
-        if value > limit:
-            return self._result(
-                False,
-                f"{what} residual {value * 1000:.1f} um > {limit * 1000:g} um: "
-                "a spot on a hole or fastener head, or a panel more curved than the model",
-                n,
-                plane_rms,
-                model_rms,
-                point,
-                spots,
-            )
+        refusal = self._residual_refusal(spots, m, n, plane_rms, model_rms)
+        if refusal:
+            return self._result(False, refusal, n, plane_rms, model_rms, point, spots)
         if tilt_deg(n) > self.validity.max_tilt_deg:
             return self._result(
                 False,
@@ -185,6 +203,42 @@ class NormalEstimator:
                 spots,
             )
         return self._result(True, "ok", n, plane_rms, model_rms, point, spots)
+
+    def _residual_refusal(self, spots, m, n, plane_rms, model_rms) -> str | None:
+        """Why the residual is too large, naming the likely cause and the key to set; None if it is not."""
+        v = self.validity
+        if self.method == "radius":
+            # The known-radius model leaves a spare degree of freedom of its own to check against.
+            if model_rms <= v.max_residual_mm:
+                return None
+            return (
+                f"curved-model residual {model_rms * 1000:.1f} um > {v.max_residual_mm * 1000:g} um: "
+                "a spot on a hole or fastener head, or laser.panel (radius_mm, axis) is not this panel"
+            )
+        # The quadric uses the spare degree of freedom up and the MLS weights only shift it, so
+        # those are checked by the plane residual, as the plane is.
+        per_curvature = curvature_residual(spots, m, n)
+        allowed = per_curvature / v.min_radius_mm
+        limit = v.max_residual_mm + allowed
+        if plane_rms <= limit:
+            return None
+        needed = per_curvature / plane_rms  # the largest radius whose curvature alone gives this residual
+        head = (
+            f"plane residual {plane_rms * 1000:.1f} um > {limit * 1000:.1f} um "
+            f"({allowed * 1000:.1f} um for a panel of R >= {v.min_radius_mm:g} mm + "
+            f"{v.max_residual_mm * 1000:g} um): "
+        )
+        if needed >= _PLAUSIBLE_RADIUS_MM:
+            return head + (
+                f"likely curvature, the spots fit a panel of R <= {needed:.0f} mm; if it is that "
+                f"curved set laser.validity.min_radius_mm <= {needed:.0f} or laser.panel with method "
+                "radius, otherwise a spot is on a fastener head or a hole edge"
+            )
+        return head + (
+            f"likely an outlying spot (a fastener head, a hole edge or debris under one beam): only a "
+            f"panel of R {needed:.0f} mm would explain it; move the drilling point, or set "
+            "laser.validity.min_radius_mm if the panel really is that curved"
+        )
 
     # -- curvature correction -----------------------------------------------------------------------
     def _curved(self, spots, n, point) -> tuple[np.ndarray, np.ndarray, float, float]:
