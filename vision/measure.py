@@ -1,4 +1,5 @@
-"""The staged pose measurement: fast ellipse estimate -> low-rank refinement (or tracking).
+"""The staged pose measurement: fast ellipse estimate -> low-rank refinement (or tracking) -> a
+model-based fit on the pixels, which gives the pose its 1-sigma uncertainty.
 
 `measure(img)` returns a PoseResult, never raises for a bad image: an image without a usable
 target is `valid = False` with a one-line `reason`, and no pose is guessed (position/rpy None).
@@ -19,6 +20,7 @@ from gateway.config import CellConfig
 from .camera import Camera, PlanePose, plane_to_pose_B
 from .ellipse import TargetNotFound, estimate
 from .lowrank import refine, track
+from .pixelfit import PixelFit, fit_pixels, pose_vector
 from .target import RingTarget
 
 # Acceptance thresholds (why: beyond these the image is not the target we know).
@@ -28,6 +30,8 @@ MAX_RANK_RESIDUAL = 0.1  # RMS inlier residual of the unfolded target, in units 
 MAX_SPARSE = 0.3  # share of unfolded samples that may be outliers (occlusion, clutter)
 MAX_REFINE_JUMP_PX = 3.0  # refinement moving the centre further than this from stage 1: rejected
 MAX_REFINE_JUMP_DEG = 1.0
+MAX_PIXEL_OUTLIERS = 0.5  # share of the pixel fit's candidate pixels it may set aside
+MAX_TRACK_PIXEL_JUMP_PX = 1.5  # the pixel fit may move a tracked pose this far (the tracker's own error)
 
 
 @dataclass
@@ -38,6 +42,8 @@ class PoseResult:
     position_mm: list[float] | None = None
     rpy_deg: list[float | None] | None = None
     residual: float | None = None  # stage 1: edge RMS px; stage 2/3: relative rank residual
+    # 1-sigma in frame B: {"position_mm": [sx, sy, sz], "rpy_deg": [None, s_pitch, s_yaw]}
+    sigma: dict[str, list[float | None]] | None = None
     centre_px: list[float] | None = None
     plane: PlanePose | None = field(default=None, repr=False)
     timing_ms: dict[str, float] = field(default_factory=dict)
@@ -51,6 +57,7 @@ class PoseResult:
             "stage": self.stage,
             "reason": self.reason,
             "residual": self.residual,
+            "sigma": self.sigma,
             "centre_px": self.centre_px,
             "timing_ms": {k: round(v, 3) for k, v in self.timing_ms.items()},
             **self.details,
@@ -64,9 +71,17 @@ def invalid(reason: str, **timing: float) -> PoseResult:
 class PoseMeter:
     """Measures the target pose in images of one camera; keeps the last pose for tracking."""
 
-    def __init__(self, camera: Camera, target: RingTarget, n_angles: int = 512, track_angles: int = 128):
+    def __init__(
+        self,
+        camera: Camera,
+        target: RingTarget,
+        n_angles: int = 512,
+        track_angles: int = 128,
+        blur_px: float = 1.0,
+    ):
         self.camera = camera
         self.target = target
+        self.blur_px = blur_px  # starting value of the pixel fit's blur (it fits its own)
         self.n_angles = n_angles
         self.track_angles = track_angles
         self.last: PlanePose | None = None
@@ -74,20 +89,65 @@ class PoseMeter:
 
     @classmethod
     def from_config(cls, cfg: CellConfig) -> PoseMeter:
-        return cls(Camera.from_config(cfg), RingTarget.from_config(cfg))
+        return cls(Camera.from_config(cfg), RingTarget.from_config(cfg), blur_px=cfg.camera.blur_px)
 
-    def _result(self, plane: PlanePose, stage: str, residual: float, **extra) -> PoseResult:
+    def _result(
+        self, plane: PlanePose, stage: str, residual: float, fit: PixelFit | None = None, **extra
+    ) -> PoseResult:
         position, pitch, yaw = plane_to_pose_B(plane, self.camera)
+        sigma = None
+        if fit is not None:
+            position_s, rpy_s = fit.pose_sigma(self.camera)
+            # A pose the pixel fit did not move to: its distance from the fit counts as error too.
+            gap = pose_vector(fit.plane, self.camera) - pose_vector(plane, self.camera)
+            s = np.hypot([*position_s, *rpy_s[1:]], gap)
+            if np.all(np.isfinite(s)) and np.all(s > 0):
+                sigma = {
+                    "position_mm": [float(v) for v in s[:3]],
+                    "rpy_deg": [None, float(s[3]), float(s[4])],
+                }
         return PoseResult(
             True,
             stage,
             position_mm=[float(v) for v in position],
             rpy_deg=[None, pitch, yaw],
             residual=residual,
+            sigma=sigma,
             centre_px=[float(v) for v in self.camera.project(plane.X0)],
             plane=plane,
             **extra,
         )
+
+    def _fit_pixels(self, img: np.ndarray, plane: PlanePose, iterations: int) -> PixelFit | None:
+        try:
+            return fit_pixels(img, plane, self.target, self.camera, self.blur_px, iterations)
+        except (ValueError, np.linalg.LinAlgError):
+            return None
+
+    def _moved(self, a: PlanePose, b: PlanePose) -> tuple[float, float]:
+        """Distance between two poses: centre image (px) and normal (deg)."""
+        jump_px = float(np.linalg.norm(self.camera.project(a.X0) - self.camera.project(b.X0)))
+        jump_deg = float(np.degrees(np.arccos(np.clip(a.n @ b.n, -1, 1))))
+        return jump_px, jump_deg
+
+    def _pixel_stage(self, img, start: PlanePose, stage1: PlanePose, max_px: float, iterations: int):
+        """The pixel fit from `start`, or None when it fails, diverges or moves too far from `stage1`."""
+        fit = self._fit_pixels(img, start, iterations)
+        if fit is None or not np.all(np.isfinite(fit.cov)) or fit.outliers > MAX_PIXEL_OUTLIERS:
+            return None
+        jump_px, jump_deg = self._moved(fit.plane, stage1)
+        return fit if jump_px <= max_px and jump_deg <= MAX_REFINE_JUMP_DEG else None
+
+    @staticmethod
+    def _pixel_details(fit: PixelFit | None) -> dict[str, Any]:
+        if fit is None or fit.iterations == 0:
+            return {"refined": "none"}
+        return {
+            "refined": "pixels",
+            "noise_grey": round(fit.noise, 3),
+            "blur_px": round(fit.blur_px, 3),
+            "pixel_outliers": round(fit.outliers, 4),
+        }
 
     def check_image(self, img: Any, contrast: bool = True) -> str | None:
         """Why the image cannot be measured, or None (`contrast`: also scan it for emptiness)."""
@@ -147,25 +207,35 @@ class PoseMeter:
             self.last = est.plane
             return stage1
         lr = refine(img, est.plane, self.target, self.camera, n_angles=self.n_angles)
-        timing["lowrank"] = 1e3 * (time.perf_counter() - t1)
+        t2 = time.perf_counter()
+        timing["lowrank"] = 1e3 * (t2 - t1)
         details |= {"iterations": lr.iterations, "sparse_fraction": round(lr.sparse_fraction, 4)}
-        jump_px = float(np.linalg.norm(self.camera.project(lr.plane.X0) - self.camera.project(est.plane.X0)))
-        jump_deg = float(np.degrees(np.arccos(np.clip(lr.plane.n @ est.plane.n, -1, 1))))
-        if (
+        jump_px, jump_deg = self._moved(lr.plane, est.plane)
+        lr_ok = not (
             not lr.converged
             or lr.rank_residual > MAX_RANK_RESIDUAL
             or lr.sparse_fraction > MAX_SPARSE
             or jump_px > MAX_REFINE_JUMP_PX
             or jump_deg > MAX_REFINE_JUMP_DEG
-        ):
+        )
+        fit = self._pixel_stage(img, lr.plane if lr_ok else est.plane, est.plane, MAX_REFINE_JUMP_PX, 6)
+        timing["pixels"] = 1e3 * (time.perf_counter() - t2)
+        details |= self._pixel_details(fit)
+        if not lr_ok and fit is None:
             stage1.reason = (
                 f"low-rank refinement rejected (converged={lr.converged}, residual {lr.rank_residual:.3f}, "
                 f"moved {jump_px:.2f} px / {jump_deg:.2f} deg); ellipse estimate reported"
             )
             self.last = est.plane
             return stage1
-        self.last = lr.plane
-        return self._result(lr.plane, "lowrank", lr.rank_residual, timing_ms=timing, details=details)
+        if fit is None:
+            # The pose stays the low-rank one; its sigma comes from the pixels at that pose.
+            fit = self._fit_pixels(img, lr.plane, 0)
+            plane = lr.plane
+        else:
+            plane = fit.plane
+        self.last = plane
+        return self._result(plane, "lowrank", lr.rank_residual, fit, timing_ms=timing, details=details)
 
     def track(self, img: Any) -> PoseResult:
         """Tracking: refine from the previous frame's pose (no detection); full solve if none or lost."""
@@ -197,12 +267,19 @@ class PoseMeter:
             if result.valid and result.plane is not None:
                 self.velocity = result.plane.X0 - previous.X0
             return result
-        self.velocity = lr.plane.X0 - self.last.X0
-        self.last = lr.plane
+        t1 = time.perf_counter()
+        fit = self._pixel_stage(img, lr.plane, lr.plane, MAX_TRACK_PIXEL_JUMP_PX, 3)
+        plane = lr.plane if fit is None else fit.plane
+        if fit is None:
+            fit = self._fit_pixels(img, lr.plane, 0)
+        self.velocity = plane.X0 - self.last.X0
+        self.last = plane
         return self._result(
-            lr.plane,
+            plane,
             "track",
             lr.rank_residual,
-            timing_ms={"track": dt},
-            details={"iterations": lr.iterations, "sparse_fraction": round(lr.sparse_fraction, 4)},
+            fit,
+            timing_ms={"track": dt, "pixels": 1e3 * (time.perf_counter() - t1)},
+            details={"iterations": lr.iterations, "sparse_fraction": round(lr.sparse_fraction, 4)}
+            | self._pixel_details(fit),
         )

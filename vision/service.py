@@ -120,6 +120,7 @@ class VisionService:
             latency_ms=1e3 * (time.time() - meta.stamp),
             behind=behind,
             dropped=self.dropped,
+            sigma=r.sigma if r.valid else None,
         )
 
     def _skipped(self, n: int) -> None:

@@ -21,6 +21,10 @@ class CameraConfig(Section):
     encoding: how the simulator sends frames on `camera/image`: "mono8" (raw bytes) or "png".
     full_solve_every: the service re-runs the full solve (detection, ellipses, low-rank) every this
       many frames and whenever tracking is lost; in between it tracks from the previous frame.
+    noise_grey: expected sensor noise (1 sigma, grey levels) and blur_px: expected optical blur
+      (Gaussian sigma, px): the simulator's defaults and the bench's Cramer-Rao bound. The pose fit
+      measures both on every frame (the uncertainty it reports uses the measured noise); blur_px is
+      only its starting value.
     """
 
     fx: PositiveFloat
@@ -34,6 +38,8 @@ class CameraConfig(Section):
     rate_hz: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False)] = 10.0
     encoding: Literal["mono8", "png"] = "mono8"
     full_solve_every: Annotated[int, Field(ge=1, le=100000)] = 50
+    noise_grey: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = 2.0
+    blur_px: Annotated[float, Field(ge=0, le=20, allow_inf_nan=False)] = 1.0
 
 
 class TargetConfig(Section):

@@ -11,7 +11,11 @@ VisionPose (from the camera service), stamped with the frame's capture stamp and
   valid; stage: "ellipse" | "lowrank" | "track" | "none"; reason ("" or why not / what was rejected);
   residual: stage 1 edge RMS (px) or the relative rank residual of the unfolded target;
   latency_ms: capture stamp to publication; behind: the service skipped frames to keep up;
-  dropped: frames skipped so far.
+  dropped: frames skipped so far;
+  sigma (optional, null when not valid or not known): the pose's 1-sigma uncertainty, same frame
+    and units as the pose: {"position_mm": [sx, sy, sz], "rpy_deg": [null, s_pitch, s_yaw]},
+    positive finite numbers (roll null as in rpy_deg). A pose without it is still valid, so older
+    publishers keep working.
 """
 
 from __future__ import annotations
@@ -20,11 +24,29 @@ import json
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from .schema import Message, MessageError, decode
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+PositiveFinite = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+
+
+class PoseSigma(BaseModel):
+    """1-sigma uncertainty of a VisionPose: position (mm) and [null, pitch, yaw] (deg), frame B."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    position_mm: Annotated[list[PositiveFinite], Field(min_length=3, max_length=3)]
+    rpy_deg: Annotated[list[PositiveFinite | None], Field(min_length=3, max_length=3)]
+
+    @model_validator(mode="after")
+    def _roll_unmeasured(self) -> PoseSigma:
+        if self.rpy_deg[0] is not None:
+            raise ValueError("sigma.rpy_deg[0] (roll) must be null: it is not measured")
+        if self.rpy_deg[1] is None or self.rpy_deg[2] is None:
+            raise ValueError("sigma.rpy_deg: pitch and yaw sigma must be numbers")
+        return self
 
 
 class CameraFrame(Message):
@@ -47,6 +69,7 @@ class VisionPose(Message):
     latency_ms: Annotated[float, Field(allow_inf_nan=False)] | None = None
     behind: bool = False
     dropped: Annotated[int, Field(ge=0)] = 0
+    sigma: PoseSigma | None = None
 
     @model_validator(mode="after")
     def _consistent(self) -> VisionPose:
@@ -56,6 +79,8 @@ class VisionPose(Message):
             raise ValueError("rpy_deg: pitch and yaw must be numbers")
         if self.valid and (self.position_mm is None or self.rpy_deg is None):
             raise ValueError("a valid pose needs position_mm and rpy_deg")
+        if self.sigma is not None and self.position_mm is None:
+            raise ValueError("sigma without a pose")
         return self
 
 
