@@ -104,14 +104,19 @@ def _blobs(gray: np.ndarray) -> list[_Blob]:
     contours, _ = cv2.findContours(binary, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
     out = []
     t = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    rng = np.random.default_rng(0)
     for c in contours:
         if len(c) < 16:
             continue
         (cx, cy), (w, h), ang = cv2.fitEllipse(c)
-        if min(w, h) < 4 or min(w, h) < 0.5 * max(w, h):
-            continue
         area = cv2.contourArea(c)
-        if not 0.9 < area / (np.pi * w * h / 4) < 1.1:
+        if not 0.9 < area / (np.pi * w * h / 4 + 1e-9) < 1.1:
+            # A ring merged with an occluder or cut by the border: the ellipse of its longest arc.
+            arc = _arc_ellipse(c.reshape(-1, 2).astype(np.float32), rng)
+            if arc is None:
+                continue
+            (cx, cy), (w, h), ang = arc
+        if min(w, h) < 4 or min(w, h) < 0.5 * max(w, h):
             continue
         centre = (np.array([cx, cy]) + 0.5) * scale - 0.5
         axes = np.array([w, h]) * scale
@@ -123,6 +128,47 @@ def _blobs(gray: np.ndarray) -> list[_Blob]:
             continue
         out.append(_Blob(centre, axes, ang, bool(np.mean(inside) < np.mean(outside))))
     return out
+
+
+def _arc_ellipse(pts: np.ndarray, rng: np.random.Generator, tries: int = 40):
+    """RANSAC ellipse through a contour's points: the one that explains most of them (within 1 px,
+    covering at least half its own perimeter), or None. Finds a ring edge whose contour runs on
+    along an occluder's outline."""
+    if len(pts) < 40:
+        return None
+    best, best_count = None, 0
+    for _ in range(tries):
+        start = int(rng.integers(len(pts)))
+        # Five points spread along a quarter of the contour: they lie on one arc more often than not.
+        idx = (start + np.linspace(0, len(pts) // 4, 6).astype(int)) % len(pts)
+        try:
+            (cx, cy), (w, h), ang = cv2.fitEllipse(pts[idx])
+        except cv2.error:
+            continue
+        if not (4 <= min(w, h) and min(w, h) >= 0.5 * max(w, h) and max(w, h) < 1e5):
+            continue
+        d = _ellipse_distance(pts, (cx, cy), (w, h), ang)
+        count = int(np.count_nonzero(d < 1.0))
+        if count > best_count:
+            best, best_count = ((cx, cy), (w, h), ang), count
+    if best is None:
+        return None
+    perimeter = np.pi * 0.5 * (best[1][0] + best[1][1])
+    inliers = pts[_ellipse_distance(pts, *best) < 1.0]
+    if len(inliers) < 0.5 * perimeter or len(inliers) < 20:
+        return None
+    return cv2.fitEllipse(inliers)
+
+
+def _ellipse_distance(pts, centre, axes, angle_deg) -> np.ndarray:
+    """Approximate distance (px) of points from an ellipse (radial, in its normalized frame)."""
+    th = np.radians(angle_deg)
+    d = pts - np.asarray(centre, np.float32)
+    x = d[:, 0] * np.cos(th) + d[:, 1] * np.sin(th)
+    y = -d[:, 0] * np.sin(th) + d[:, 1] * np.cos(th)
+    a, b = 0.5 * axes[0], 0.5 * axes[1]
+    r = np.hypot(x / a, y / b)
+    return np.abs(r - 1.0) * np.sqrt(a * b)
 
 
 def detect(gray: np.ndarray, target: RingTarget) -> tuple[dict[int, _Blob], float]:

@@ -82,6 +82,7 @@ class PoseMeter:
         self.camera = camera
         self.target = target
         self.blur_px = blur_px  # starting value of the pixel fit's blur (it fits its own)
+        self.last_blur: float | None = None
         self.n_angles = n_angles
         self.track_angles = track_angles
         self.last: PlanePose | None = None
@@ -119,10 +120,15 @@ class PoseMeter:
         )
 
     def _fit_pixels(self, img: np.ndarray, plane: PlanePose, iterations: int) -> PixelFit | None:
+        # Start from the blur the last fit measured (the optics change slowly), less the pixel's area.
+        blur = self.blur_px if self.last_blur is None else float(np.sqrt(max(self.last_blur**2 - 1 / 12, 0.0)))
         try:
-            return fit_pixels(img, plane, self.target, self.camera, self.blur_px, iterations)
+            fit = fit_pixels(img, plane, self.target, self.camera, blur, iterations)
         except (ValueError, np.linalg.LinAlgError):
             return None
+        if iterations and fit.converged:
+            self.last_blur = fit.blur_px
+        return fit
 
     def _moved(self, a: PlanePose, b: PlanePose) -> tuple[float, float]:
         """Distance between two poses: centre image (px) and normal (deg)."""
@@ -130,13 +136,13 @@ class PoseMeter:
         jump_deg = float(np.degrees(np.arccos(np.clip(a.n @ b.n, -1, 1))))
         return jump_px, jump_deg
 
-    def _pixel_stage(self, img, start: PlanePose, stage1: PlanePose, max_px: float, iterations: int):
-        """The pixel fit from `start`, or None when it fails, diverges or moves too far from `stage1`."""
+    def _pixel_stage(self, img, start: PlanePose, anchor: PlanePose, max_px: float, iterations: int):
+        """The pixel fit from `start`, or None when it fails, sets too many pixels aside, or moves the
+        centre's image more than `max_px` from `anchor` (the tilt is the fit's to decide)."""
         fit = self._fit_pixels(img, start, iterations)
         if fit is None or not np.all(np.isfinite(fit.cov)) or fit.outliers > MAX_PIXEL_OUTLIERS:
             return None
-        jump_px, jump_deg = self._moved(fit.plane, stage1)
-        return fit if jump_px <= max_px and jump_deg <= MAX_REFINE_JUMP_DEG else None
+        return fit if self._moved(fit.plane, anchor)[0] <= max_px else None
 
     @staticmethod
     def _pixel_details(fit: PixelFit | None) -> dict[str, Any]:
@@ -218,7 +224,12 @@ class PoseMeter:
             or jump_px > MAX_REFINE_JUMP_PX
             or jump_deg > MAX_REFINE_JUMP_DEG
         )
-        fit = self._pixel_stage(img, lr.plane if lr_ok else est.plane, est.plane, MAX_REFINE_JUMP_PX, 6)
+        # The pixel fit is the maximum-likelihood arbiter: from the low-rank pose, and also from the
+        # ellipse pose when the two disagree (near head-on the conic normal can be degrees off, and
+        # the low-rank step that fixes it is then refused as a jump); the lower residual wins.
+        starts = [lr.plane] if lr_ok else [est.plane, lr.plane]
+        fits = [f for f in (self._pixel_stage(img, p, est.plane, MAX_REFINE_JUMP_PX, 6) for p in starts) if f]
+        fit = min(fits, key=lambda f: f.noise) if fits else None
         timing["pixels"] = 1e3 * (time.perf_counter() - t2)
         details |= self._pixel_details(fit)
         if not lr_ok and fit is None:
@@ -268,7 +279,7 @@ class PoseMeter:
                 self.velocity = result.plane.X0 - previous.X0
             return result
         t1 = time.perf_counter()
-        fit = self._pixel_stage(img, lr.plane, lr.plane, MAX_TRACK_PIXEL_JUMP_PX, 3)
+        fit = self._pixel_stage(img, lr.plane, lr.plane, MAX_TRACK_PIXEL_JUMP_PX, 6)
         plane = lr.plane if fit is None else fit.plane
         if fit is None:
             fit = self._fit_pixels(img, lr.plane, 0)

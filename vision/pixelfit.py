@@ -38,6 +38,8 @@ SECTORS = 16
 BAND_SIGMAS = 3.0  # the band around each edge reaches this many blur sigmas (plus BAND_EXTRA_PX)
 BAND_EXTRA_PX = 1.5
 REJECT_SIGMAS = 3.5
+EDGE_ERROR_PX = 0.002  # independent edge-position error per zone (print, lens, edge model), px
+ZONE_OUTLIER_SHARE = 0.02  # noise alone puts 0.05 % of pixels beyond 3.5 sigma
 _EPS = np.array([2e-5, 2e-5, 2e-3, 2e-3, 2e-6])
 POSE_PARAMS = 5
 
@@ -194,12 +196,13 @@ def fit_pixels(
         inliers = int(w.sum())
         dof = max(inliers - 4 * len(np.unique(zone[w > 0])) - POSE_PARAMS - 1, 1)
         noise = float(np.sqrt(np.sum(w * r * r) / dof))
-        info = normal / noise**2
         try:
-            full_cov = np.linalg.inv(info)
+            bread = np.linalg.inv(normal)
         except np.linalg.LinAlgError:
             break
-        cov = full_cov[:POSE_PARAMS, :POSE_PARAMS]
+        # An edge displaced by EDGE_ERROR_PX in one zone changes the pixels by gain * dP/drho * shift.
+        shift = jw * (gain * dp_drho * EDGE_ERROR_PX / px_per_mm)[:, None]
+        cov = _covariance(bread, noise, jw * r[:, None], shift, zone, n_zones)[:POSE_PARAMS, :POSE_PARAMS]
         keep_share = inliers / max(int(use.sum()), 1)
         if not update:
             break
@@ -215,6 +218,25 @@ def fit_pixels(
     )
 
 
+def _covariance(bread, noise, scores, shift, zone, n_zones) -> np.ndarray:
+    """Parameter covariance: the larger of the Gauss-Newton one noise^2 (J^T J)^-1 and the
+    zone-clustered sandwich (J^T J)^-1 (sum_z g_z g_z^T) (J^T J)^-1 with g_z = J_z^T r_z (residuals
+    that follow a zone's Jacobian: unmodelled light or blur shape), plus the effect of an
+    independent edge error of EDGE_ERROR_PX in every zone (print, lens and edge-model error that
+    no residual shows)."""
+
+    def per_zone(columns):
+        return np.stack([np.bincount(zone, c, n_zones) for c in columns.T], axis=-1)
+
+    g = per_zone(scores)
+    n, p = int(np.any(g != 0, axis=1).sum()), scores.shape[1]
+    sandwich = bread @ (g.T @ g) @ bread * n / max(n - p, 1)
+    gn = noise**2 * bread
+    e = per_zone(shift)
+    model = bread @ (e.T @ e) @ bread
+    return model + (sandwich if np.trace(sandwich[:2, :2]) > np.trace(gn[:2, :2]) else gn)
+
+
 def _weights(r, w, zone, n_zones, contrast, use):
     """0/1 weights: zones with little contrast or a poor fit, then pixels beyond REJECT_SIGMAS."""
     live = use & (w > 0)
@@ -228,5 +250,9 @@ def _weights(r, w, zone, n_zones, contrast, use):
     good = populated & (np.sqrt(ms) < 3.0 * typical_rms) & (np.abs(contrast) > 0.5 * typical_contrast)
     w = use & good[zone]
     noise = 1.4826 * np.median(np.abs(r[w])) if w.any() else np.nan
-    w = w & (np.abs(r) < REJECT_SIGMAS * noise)
-    return w.astype(float), noise
+    ok = w & (np.abs(r) < REJECT_SIGMAS * noise)
+    # A zone with more than a few outliers holds a foreign edge (an occluder's, a shadow's): its
+    # other pixels are biased by the edge's blurred tail, so the whole zone goes.
+    bad_share = np.bincount(zone, w & ~ok, n_zones) / np.maximum(np.bincount(zone, w, n_zones), 1)
+    ok &= (bad_share < ZONE_OUTLIER_SHARE)[zone]
+    return ok.astype(float), noise

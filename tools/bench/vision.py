@@ -36,135 +36,167 @@ from gateway.config import load_config  # noqa: E402
 from vision.camera import R_CB, Camera, axis_angle_deg, plane_to_pose_B, rotation_from_rpy  # noqa: E402
 from vision.lowrank import perturbed, refine  # noqa: E402
 from vision.measure import PoseMeter  # noqa: E402
-from vision.render import Effects, plane_of, render_frame  # noqa: E402
+from vision.render import Effects, _radius, _rays, plane_of, render_frame  # noqa: E402
 
-DISTANCES = [500.0, 1000.0, 2000.0, 3500.0]
-TILTS = [0.0, 2.5, 5.0]
-OFFSETS = [0.0, 15.0, 30.0]
-NOISES = [1.0, 2.0, 3.0]
-BLURS = [0.5, 1.0, 1.5]
+RANGES = [500.0, 1000.0, 1500.0, 2000.0, 2500.0, 3000.0, 3500.0, 4000.0]
+COMPONENTS = ("x", "y", "z", "pitch", "yaw")  # frame B; x is the depth (along the camera's axis)
 
 
-def random_pose(cam_distance: float, d: float, offset: float, tilt: float, rng) -> list[float]:
+def hard_pose(cam_distance: float, d: float, rng) -> list[float]:
+    """Lateral offset up to 20 mm, tilt up to 3 deg (random direction), roll up to 10 deg."""
     a, b = rng.uniform(0, 2 * np.pi, 2)
-    # Tilt of `tilt` degrees in a random direction: pitch/yaw components (roll is irrelevant).
-    return [
-        cam_distance - d,
-        offset * np.cos(a),
-        offset * np.sin(a),
-        float(rng.uniform(-180, 180)),
-        tilt * np.cos(b),
-        tilt * np.sin(b),
-    ]
+    off, tilt = 20.0 * np.sqrt(rng.uniform()), 3.0 * rng.uniform()
+    roll = float(rng.uniform(-10, 10))
+    return [cam_distance - d, off * np.cos(a), off * np.sin(a), roll, tilt * np.cos(b), tilt * np.sin(b)]
 
 
-def score(plane, pose, cam) -> dict[str, float]:
-    position, _, _ = plane_to_pose_B(plane, cam)
-    e = position - np.asarray(pose[:3])
+def hard_effects(cfg, rng) -> Effects:
+    """10 % light gradient, clutter around the plate, up to a quarter of the rings occluded, defocus
+    (blur up to 1.5 x the configured one), the configured noise."""
+    return Effects(
+        noise=cfg.camera.noise_grey,
+        blur=cfg.camera.blur_px * float(rng.uniform(1.0, 1.5)),
+        gradient=0.1,
+        clutter=12,
+        occlusion=float(rng.uniform(0.0, 0.25)),
+    )
+
+
+def errors(result, pose) -> tuple[np.ndarray, np.ndarray] | None:
+    """(error, sigma) of x, y, z (mm), pitch, yaw (deg) of a measured pose, or None."""
+    if not result.valid or result.sigma is None:
+        return None
+    got = np.array([*result.position_mm, *result.rpy_deg[1:]])
+    sigma = np.array([*result.sigma["position_mm"], *result.sigma["rpy_deg"][1:]])
+    return got - np.array([*pose[:3], *pose[4:]]), sigma
+
+
+def row_summary(rows: list[tuple[np.ndarray, np.ndarray]]) -> dict:
+    """RMS per axis (tilt: pitch and yaw pooled; lateral: y and z pooled), depth, and the mean
+    squared normalized error over all five components."""
+    if not rows:
+        return {"frames": 0}
+    e = np.array([r[0] for r in rows])
+    z = np.array([r[0] / r[1] for r in rows])
     return {
-        "lateral_mm": float(np.hypot(e[1], e[2])),
-        "depth_mm": float(abs(e[0])),
-        "tilt_deg": axis_angle_deg(R_CB.T @ plane.n, rotation_from_rpy(*pose[3:])[:, 0]),
+        "frames": len(rows),
+        "tilt_deg": round(float(np.sqrt(np.mean(e[:, 3:] ** 2))), 5),
+        "tilt_max_deg": round(float(np.max(np.abs(e[:, 3:]))), 5),
+        "lateral_mm": round(float(np.sqrt(np.mean(e[:, 1:3] ** 2))), 5),
+        "depth_mm": round(float(np.sqrt(np.mean(e[:, 0] ** 2))), 4),
+        "nees": round(float(np.mean(z**2)), 3),
     }
-
-
-def summary(rows: list[dict[str, float]]) -> dict[str, dict[str, float]]:
-    out = {}
-    for key in ("lateral_mm", "depth_mm", "tilt_deg"):
-        v = np.array([r[key] for r in rows])
-        out[key] = {"rms": round(float(np.sqrt(np.mean(v**2))), 5), "max": round(float(v.max()), 5)}
-    return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=None)
-    ap.add_argument("--repeats", type=int, default=3, help="frames per distance x tilt cell (3)")
+    ap.add_argument("--images", type=int, default=3, help="hard images per range (3)")
+    ap.add_argument("--ranges", type=float, nargs="+", default=RANGES, help="camera-target distances, mm")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--basin", action="store_true", help="also measure the low-rank basin at 2 m (slow)")
+    ap.add_argument("--table", action="store_true", help="print the range table before the JSON object")
     args = ap.parse_args()
+    if args.images < 1:
+        ap.error(f"--images must be >= 1, got {args.images}")
     cfg = load_config(args.config)
     meter = PoseMeter.from_config(cfg)
-    cam, tgt = meter.camera, meter.target
+    cam = meter.camera
     rng = np.random.default_rng(args.seed)
 
-    # Grid: every distance x tilt cell, with offset, noise and blur cycled through their levels.
-    frames = []
-    i = 0
-    for d in DISTANCES:
-        for tilt in TILTS:
-            for _ in range(args.repeats):
-                frames.append((d, OFFSETS[i % 3], tilt, NOISES[(i // 3) % 3], BLURS[(i // 9) % 3], "grid"))
-                i += 1
-    # The brief's target condition: 2 m or nearer, noise 2, blur 1.
-    for d in (500.0, 1000.0, 1500.0, 2000.0):
-        for tilt in TILTS:
-            for j in range(2):
-                frames.append((d, OFFSETS[(j + int(tilt)) % 3], tilt, 2.0, 1.0, "target"))
-
-    rows = []
-    t_full = []
-    invalid = 0
-    for d, off, tilt, noise, blur, group in frames:
-        pose = random_pose(cam.distance_mm, d, off, tilt, rng)
-        img = render_frame(cfg, pose, rng, Effects(noise=noise, blur=blur))
-        t0, c0 = time.perf_counter(), time.process_time()
-        r = meter.measure(img)
-        t_full.append((1e3 * (time.perf_counter() - t0), 1e3 * (time.process_time() - c0)))
-        est = meter.measure(img, refine_stage=False)
-        if not (r.valid and est.valid):
-            invalid += 1
-            continue
-        rows.append(
+    table = []
+    t_full, t_track = [], []
+    for d in args.ranges:
+        full, tracked, invalid = [], [], 0
+        for _ in range(args.images):
+            pose = hard_pose(cam.distance_mm, d, rng)
+            fx = hard_effects(cfg, rng)
+            t0, c0 = time.perf_counter(), time.process_time()
+            r = meter.measure(render_frame(cfg, pose, rng, fx))
+            t_full.append((1e3 * (time.perf_counter() - t0), 1e3 * (time.process_time() - c0)))
+            # The next frame, 100 ms later on a 20 mm/s approach with a slow turn: tracked.
+            nxt = list(np.add(pose, [2.0, 0.05, -0.05, 0.0, 0.01, -0.01]))
+            t0, c0 = time.perf_counter(), time.process_time()
+            tr = meter.track(render_frame(cfg, nxt, rng, fx))
+            t_track.append((1e3 * (time.perf_counter() - t0), 1e3 * (time.process_time() - c0)))
+            e_full, e_track = errors(r, pose), errors(tr, nxt)
+            invalid += (e_full is None) + (e_track is None)
+            if e_full is not None:
+                full.append(e_full)
+            if e_track is not None and tr.stage == "track":
+                tracked.append(e_track)
+        bound = cramer_rao(cfg, meter, d)
+        table.append(
             {
-                "d": d,
-                "group": group,
-                "ellipse": score(est.plane, pose, cam),
-                "lowrank": score(r.plane, pose, cam),
-                "stage": r.stage,
+                "range_mm": d,
+                "bound": bound,
+                "full": row_summary(full),
+                "track": row_summary(tracked),
+                "invalid": invalid,
             }
         )
-
-    def side_by_side(sel):
-        return {s: summary([r[s] for r in sel]) for s in ("ellipse", "lowrank")} | {"frames": len(sel)}
-
-    grid_rows = [r for r in rows if r["group"] == "grid"]
-    target_rows = [r for r in rows if r["group"] == "target"]
-    tgt_summary = side_by_side(target_rows)
+        for stage in ("full", "track"):
+            row = table[-1][stage]
+            if row["frames"]:
+                row["tilt_over_bound"] = round(row["tilt_deg"] / bound["tilt_deg"], 2)
     result = {
-        "camera": {"width": cam.width, "height": cam.height, "fx": cam.fx, "rings_mm": list(tgt.edges_mm)},
-        "grid": {
-            "distance_mm": DISTANCES,
-            "tilt_deg": TILTS,
-            "offset_mm": OFFSETS,
-            "noise_sigma": NOISES,
-            "blur_px": BLURS,
-            "frames": len(frames),
-            "invalid": invalid,
-            "refinement_rejected": sum(r["stage"] != "lowrank" for r in rows),
+        "camera": {
+            "width": cam.width,
+            "height": cam.height,
+            "fx": cam.fx,
+            "rings_mm": list(meter.target.edges_mm),
         },
-        "all": side_by_side(grid_rows),
-        "by_distance_mm": {
-            str(int(d)): side_by_side([r for r in grid_rows if r["d"] == d]) for d in DISTANCES
+        "images": {
+            "per_range": args.images,
+            "pose": "lateral offset <= 20 mm, tilt <= 3 deg, roll <= 10 deg",
+            "effects": f"noise {cfg.camera.noise_grey} grey, blur {cfg.camera.blur_px}-{1.5 * cfg.camera.blur_px:g} px, "
+            "gradient 10 %, clutter 12, occlusion <= 25 % of the plate",
         },
-        "target": {
-            "condition": "distance 500-2000 mm, tilt 0-5 deg, offset 0-30 mm, noise 2, blur 1",
-            **tgt_summary,
-            "met": {
-                "tilt_rms_0.02_deg": tgt_summary["lowrank"]["tilt_deg"]["rms"] <= 0.02,
-                "centre_rms_0.05_mm": tgt_summary["lowrank"]["lateral_mm"]["rms"] <= 0.05,
-            },
+        "ranges": table,
+        "met": {
+            "within_2x_bound": all(
+                row[s].get("tilt_over_bound", np.inf) <= 2.0 for row in table for s in ("full", "track")
+            ),
+            "nees_0.7_1.5": all(
+                0.7 <= row[s].get("nees", 0) <= 1.5 for row in table for s in ("full", "track")
+            ),
         },
-        "basin": basin(cfg, meter, rng),
+        "timing_ms": timing(t_full, t_track),
     }
-    result["cramer_rao"] = cramer_rao(cfg, meter)
-    result["timing_ms"] = timing(cfg, meter, rng, t_full)
+    if args.basin:
+        result["basin"] = basin(cfg, meter, rng)
+    if args.table:
+        print_table(table)
     print(json.dumps(result))
+
+
+def print_table(table: list[dict]) -> None:
+    head = (
+        f"{'range':>6} {'bound':>8} {'RMS full':>8} {'track':>8} {'x bnd':>6}"
+        f" {'lat bnd':>8} {'lat full':>8} {'track':>8} {'dep bnd':>7} {'dep full':>8} {'track':>7}"
+        f" {'NEES f':>6} {'NEES t':>6}"
+    )
+    print("tilt per axis (deg), lateral per axis and depth (mm); bound = Cramer-Rao 1-sigma", file=sys.stderr)
+    print(head, file=sys.stderr)
+    for row in table:
+        b, f, t = row["bound"], row["full"], row["track"]
+
+        def g(r, k, fmt):
+            return format(r[k], fmt) if k in r else "-"
+
+        print(
+            f"{row['range_mm']:6.0f} {b['tilt_deg']:8.4f} {g(f, 'tilt_deg', '8.4f')} {g(t, 'tilt_deg', '8.4f')}"
+            f" {g(f, 'tilt_over_bound', '6.2f')} {b['lateral_mm']:8.5f} {g(f, 'lateral_mm', '8.5f')}"
+            f" {g(t, 'lateral_mm', '8.5f')} {b['depth_mm']:7.4f} {g(f, 'depth_mm', '8.4f')} {g(t, 'depth_mm', '7.4f')}"
+            f" {g(f, 'nees', '6.2f')} {g(t, 'nees', '6.2f')}",
+            file=sys.stderr,
+        )
 
 
 def basin(cfg, meter: PoseMeter, rng) -> dict:
     """Largest initial tilt error / centre offset from which refine() still converges, at 2 m."""
     cam, tgt = meter.camera, meter.target
-    pose = random_pose(cam.distance_mm, 2000.0, 10.0, 2.0, rng)
+    pose = hard_pose(cam.distance_mm, 2000.0, rng)
     img = render_frame(cfg, pose, rng, Effects(noise=2.0, blur=1.0))
     truth = plane_of(pose, cam)
 
@@ -178,8 +210,10 @@ def basin(cfg, meter: PoseMeter, rng) -> dict:
                 lr = refine(img, perturbed(truth, q, cam), tgt, cam, n_angles=meter.n_angles, max_outer=15)
             except ValueError:
                 continue
-            s = score(lr.plane, pose, cam)
-            ok += s["tilt_deg"] < 0.1 and s["lateral_mm"] < 0.05
+            position, _, _ = plane_to_pose_B(lr.plane, cam)
+            lateral = np.hypot(*(position[1:] - pose[1:3]))
+            tilt = axis_angle_deg(R_CB.T @ lr.plane.n, rotation_from_rpy(*pose[3:])[:, 0])
+            ok += tilt < 0.1 and lateral < 0.05
         return ok == 4
 
     tilt_ok = 0.0
@@ -200,50 +234,47 @@ def basin(cfg, meter: PoseMeter, rng) -> dict:
     }
 
 
-def cramer_rao(cfg, meter: PoseMeter, sigma: float = 2.0, blur: float = 1.0) -> dict:
-    """Noise floor: the Cramer-Rao bound of any unbiased estimator using every pixel, from the
-    Fisher information J^T J / sigma^2 of the noise-free image in (x, y, z, pitch, yaw). Rendered
-    in a crop around the target (same pixels, shifted principal point) to keep it quick."""
-    cam = meter.camera
-    out = {}
-    for d in (1000.0, 2000.0, 3500.0):
-        for tilt in (0.0, 5.0):
-            pose = np.array([cam.distance_mm - d, 0.0, 0.0, 0.0, tilt, 0.0])
-            half = int(1.3 * meter.target.plate_mm * cam.fx / d) + 12
-            crop = Camera(cam.fx, cam.fy, half + 0.5, half + 0.5, 2 * half + 2, 2 * half + 2, cam.distance_mm)
-            cols = []
-            for i, eps in ((0, 0.5), (1, 0.2), (2, 0.2), (4, 0.2), (5, 0.2)):
-                img = []
-                for sgn in (1, -1):
-                    p = pose.copy()
-                    p[i] += sgn * eps
-                    img.append(render_frame(cfg, p, None, Effects(noise=0, blur=blur), crop, quantize=False))
-                cols.append(((img[0] - img[1]) / (2 * eps)).ravel().astype(np.float64))
-            J = np.array(cols).T
-            sd = np.sqrt(np.diag(np.linalg.inv(J.T @ J / sigma**2)))
-            out[f"{int(d)}mm_tilt{int(tilt)}deg"] = {
-                "lateral_mm": round(float(np.hypot(sd[1], sd[2])), 5),
-                "depth_mm": round(float(sd[0]), 4),
-                "tilt_deg": round(float(np.hypot(sd[3], sd[4])), 4),
-            }
-    return {"noise_sigma": sigma, "blur_px": blur, "one_sigma": out}
+def cramer_rao(cfg, meter: PoseMeter, d: float, tilt: float = 1.5) -> dict:
+    """Noise floor at range d: the Cramer-Rao bound of an unbiased estimator, from the Fisher
+    information J^T J / sigma^2 of the noise-free rendered image (the renderer's derivatives, by
+    central differences) in (x, y, z, pitch, yaw), at the configured noise and blur, known light,
+    a tilt of `tilt` deg (the RMS tilt of the bench's poses). Only pixels inside the outer ring's
+    band count: the plate's rim borders on the scene, which no estimator can trust. Rendered in a
+    crop around the target (same pixels, shifted principal point) to keep it quick."""
+    cam, tgt = meter.camera, meter.target
+    sigma, blur = cfg.camera.noise_grey, cfg.camera.blur_px
+    pose = np.array([cam.distance_mm - d, 0.0, 0.0, 0.0, tilt / np.sqrt(2), tilt / np.sqrt(2)])
+    half = int(1.3 * tgt.plate_mm * cam.fx / d) + 12
+    crop = Camera(cam.fx, cam.fy, half + 0.5, half + 0.5, 2 * half + 2, 2 * half + 2, cam.distance_mm)
+    v, u = np.mgrid[0 : crop.height, 0 : crop.width].astype(float)
+    rho = _radius(plane_of(pose, crop), _rays(crop, u, v))
+    used = (rho < 0.5 * (tgt.edges[-1] + tgt.plate_mm)).ravel()
+    fx = Effects(noise=0, blur=blur, supersample=16 if d >= 1500 else 8)  # 8: quick at near range
+    cols = []
+    # Steps that move the outer ring by about half a pixel: the supersampled coverage of a smaller
+    # move is quantized, and its noise would count as information.
+    mm_per_px = d / cam.fx
+    ring_px = tgt.edges[-1] / mm_per_px
+    tilt_step = float(np.degrees(0.5 / ring_px))
+    steps = (0.5 * d / ring_px, 0.5 * mm_per_px, 0.5 * mm_per_px, tilt_step, tilt_step)
+    for i, eps in zip((0, 1, 2, 4, 5), steps, strict=True):
+        img = []
+        for sgn in (1, -1):
+            p = pose.copy()
+            p[i] += sgn * eps
+            img.append(render_frame(cfg, p, None, fx, crop, quantize=False))
+        cols.append(((img[0] - img[1]) / (2 * eps)).ravel()[used].astype(np.float64))
+    J = np.array(cols).T
+    sd = np.sqrt(np.diag(np.linalg.inv(J.T @ J / sigma**2)))
+    return {
+        "tilt_deg": round(float(np.sqrt(np.mean(sd[3:] ** 2))), 5),
+        "lateral_mm": round(float(np.sqrt(np.mean(sd[1:3] ** 2))), 6),
+        "depth_mm": round(float(sd[0]), 5),
+    }
 
 
-def timing(cfg, meter: PoseMeter, rng, t_full: list[float]) -> dict:
-    """Full solve over the grid frames; tracking along a 5 mm/frame approach at 2 m."""
-    pose = np.array(random_pose(meter.camera.distance_mm, 2000.0, 5.0, 1.0, rng))
-    imgs = []
-    for _ in range(21):
-        imgs.append((pose.copy(), render_frame(cfg, pose, rng, Effects(noise=2.0, blur=1.0))))
-        pose += [5.0, 0.05, -0.05, 0.0, 0.01, -0.01]
-    meter.measure(imgs[0][1])
-    t_track, errs = [], []
-    for p, img in imgs[1:]:
-        t0, c0 = time.perf_counter(), time.process_time()
-        r = meter.track(img)
-        t_track.append((1e3 * (time.perf_counter() - t0), 1e3 * (time.process_time() - c0)))
-        if r.valid:
-            errs.append(score(r.plane, p, meter.camera))
+def timing(t_full: list, t_track: list) -> dict:
+    """Wall-clock median and p90, and the process CPU time (median), of the bench's frames."""
 
     def stats(v):
         wall, cpu = np.array(v).T
@@ -257,7 +288,6 @@ def timing(cfg, meter: PoseMeter, rng, t_full: list[float]) -> dict:
         "full_solve": stats(t_full),
         "track": stats(t_track),
         "load_average_1min": round(os.getloadavg()[0], 2),
-        "track_accuracy": summary(errs),
         "target_full_solve_ms": 100,
         "target_track_ms": 10,
     }
