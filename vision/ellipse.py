@@ -145,7 +145,7 @@ def _arc_ellipse(pts: np.ndarray, rng: np.random.Generator, tries: int = 40):
             (cx, cy), (w, h), ang = cv2.fitEllipse(pts[idx])
         except cv2.error:
             continue
-        if not (4 <= min(w, h) and min(w, h) >= 0.5 * max(w, h) and max(w, h) < 1e5):
+        if not (min(w, h) >= 4 and min(w, h) >= 0.5 * max(w, h) and max(w, h) < 1e5):
             continue
         d = _ellipse_distance(pts, (cx, cy), (w, h), ang)
         count = int(np.count_nonzero(d < 1.0))

@@ -121,7 +121,9 @@ class PoseMeter:
 
     def _fit_pixels(self, img: np.ndarray, plane: PlanePose, iterations: int) -> PixelFit | None:
         # Start from the blur the last fit measured (the optics change slowly), less the pixel's area.
-        blur = self.blur_px if self.last_blur is None else float(np.sqrt(max(self.last_blur**2 - 1 / 12, 0.0)))
+        blur = (
+            self.blur_px if self.last_blur is None else float(np.sqrt(max(self.last_blur**2 - 1 / 12, 0.0)))
+        )
         try:
             fit = fit_pixels(img, plane, self.target, self.camera, blur, iterations)
         except (ValueError, np.linalg.LinAlgError):

@@ -161,11 +161,12 @@ def fit_pixels(
     data = img.reshape(-1)[pix.index].astype(float)
     edges = target.edges
     converged = False
-    it = 0
+    it = 0  # iterations done
     cov = np.full((POSE_PARAMS, POSE_PARAMS), np.nan)
     noise, keep_share, inliers = np.nan, 0.0, 0
     update = iterations > 0
-    for it in range(1, max(iterations, 1) + 1):
+    for step_count in range(1, max(iterations, 1) + 1):
+        it = step_count
         px_per_mm = cam.fx / plane.X0[2]
         sigma_mm = sigma_px / px_per_mm
         rho, phi = pix.polar(plane)

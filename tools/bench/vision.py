@@ -149,8 +149,8 @@ def main() -> None:
         "images": {
             "per_range": args.images,
             "pose": "lateral offset <= 20 mm, tilt <= 3 deg, roll <= 10 deg",
-            "effects": f"noise {cfg.camera.noise_grey} grey, blur {cfg.camera.blur_px}-{1.5 * cfg.camera.blur_px:g} px, "
-            "gradient 10 %, clutter 12, occlusion <= 25 % of the plate",
+            "effects": f"noise {cfg.camera.noise_grey} grey, blur {cfg.camera.blur_px:g}-"
+            f"{1.5 * cfg.camera.blur_px:g} px, gradient 10 %, clutter 12, occlusion <= 25 % of the plate",
         },
         "ranges": table,
         "met": {
@@ -171,26 +171,31 @@ def main() -> None:
 
 
 def print_table(table: list[dict]) -> None:
-    head = (
-        f"{'range':>6} {'bound':>8} {'RMS full':>8} {'track':>8} {'x bnd':>6}"
-        f" {'lat bnd':>8} {'lat full':>8} {'track':>8} {'dep bnd':>7} {'dep full':>8} {'track':>7}"
-        f" {'NEES f':>6} {'NEES t':>6}"
-    )
+    """The range table on stderr: tilt per axis (deg), lateral per axis and depth (mm), NEES."""
+    cols = [
+        ("range", lambda r: f"{r['range_mm']:.0f}"),
+        ("bound", lambda r: f"{r['bound']['tilt_deg']:.4f}"),
+        ("full", lambda r: _cell(r["full"], "tilt_deg", ".4f")),
+        ("track", lambda r: _cell(r["track"], "tilt_deg", ".4f")),
+        ("full/bnd", lambda r: _cell(r["full"], "tilt_over_bound", ".2f")),
+        ("track/bnd", lambda r: _cell(r["track"], "tilt_over_bound", ".2f")),
+        ("lat bnd", lambda r: f"{r['bound']['lateral_mm']:.5f}"),
+        ("lat full", lambda r: _cell(r["full"], "lateral_mm", ".5f")),
+        ("lat track", lambda r: _cell(r["track"], "lateral_mm", ".5f")),
+        ("dep bnd", lambda r: f"{r['bound']['depth_mm']:.4f}"),
+        ("dep full", lambda r: _cell(r["full"], "depth_mm", ".4f")),
+        ("dep track", lambda r: _cell(r["track"], "depth_mm", ".4f")),
+        ("NEES full", lambda r: _cell(r["full"], "nees", ".2f")),
+        ("NEES track", lambda r: _cell(r["track"], "nees", ".2f")),
+    ]
     print("tilt per axis (deg), lateral per axis and depth (mm); bound = Cramer-Rao 1-sigma", file=sys.stderr)
-    print(head, file=sys.stderr)
+    print(" ".join(f"{name:>10}" for name, _ in cols), file=sys.stderr)
     for row in table:
-        b, f, t = row["bound"], row["full"], row["track"]
+        print(" ".join(f"{cell(row):>10}" for _, cell in cols), file=sys.stderr)
 
-        def g(r, k, fmt):
-            return format(r[k], fmt) if k in r else "-"
 
-        print(
-            f"{row['range_mm']:6.0f} {b['tilt_deg']:8.4f} {g(f, 'tilt_deg', '8.4f')} {g(t, 'tilt_deg', '8.4f')}"
-            f" {g(f, 'tilt_over_bound', '6.2f')} {b['lateral_mm']:8.5f} {g(f, 'lateral_mm', '8.5f')}"
-            f" {g(t, 'lateral_mm', '8.5f')} {b['depth_mm']:7.4f} {g(f, 'depth_mm', '8.4f')} {g(t, 'depth_mm', '7.4f')}"
-            f" {g(f, 'nees', '6.2f')} {g(t, 'nees', '6.2f')}",
-            file=sys.stderr,
-        )
+def _cell(stats: dict, key: str, fmt: str) -> str:
+    return format(stats[key], fmt) if key in stats else "-"
 
 
 def basin(cfg, meter: PoseMeter, rng) -> dict:
