@@ -4,9 +4,13 @@ Each pose k gives, for sensor i, one equation n_k . p_i + l_ik (n_k . u_i) = d_k
 
 - `lsq` (default): for each sensor, a linear least-squares solution over all poses, then a nonlinear
   refinement with |u_i| = 1 built in (u_i is a rotation of the linear direction), with
-  scipy.optimize.least_squares. The unknowns are taken about the mean reading l0 (the spot
-  s_i = p_i + l0 u_i and u_i), which decouples them; p_i = s_i - l0 u_i is what is stored.
-  The data are checked first and a calibration that cannot be trusted is refused with the reason.
+  scipy.optimize.least_squares; then all beams together, weighted by the covariance the tracker's
+  plane error gives the four equations of one pose (a tilted plane moves every spot's equation
+  in proportion to its distance from the tilt's pivot; an offset moves them all): generalized least
+  squares, whose covariance gives each beam's spot and direction sigma. The unknowns are taken
+  about the mean reading l0 (the spot s_i = p_i + l0 u_i and u_i), which decouples them;
+  p_i = s_i - l0 u_i is what is stored. The data are checked first and a calibration that cannot
+  be trusted is refused with the reason.
 - `paper6`: the paper's method, for comparison: the first six poses, the 6x6 system of eq. 6 solved
   exactly (LU; the paper uses Gaussian elimination with full pivoting, the same solution up to
   round-off), u_i left unnormalized as the paper does.
@@ -90,11 +94,13 @@ def calibrate(
     method: str = "lsq",
     limits: CalibrationLimitsConfig | None = None,
     working_readings=None,
+    tracker: TrackerError | None = None,
 ) -> Calibration:
     """Calibrate the sensors from plate poses; CalibrationRefused when the data cannot determine them.
 
     working_readings: the readings (4,) at the working stand-off, where the predicted spot sigma is
-    taken (default: each sensor's mean reading).
+    taken (default: each sensor's mean reading). tracker: the error model of the tracker's planes
+    and the readings (default: 5 um, 0.005 deg, 1 um), for the joint weighted refinement.
     """
     if method not in METHODS:
         raise ValueError(f"unknown calibration method {method!r}; choose one of {', '.join(METHODS)}")
@@ -118,16 +124,27 @@ def calibrate(
         origins.append(p)
         directions.append(u)
         fits.append(fit)
-    cal = Calibration(
+    per_sensor = _assemble(origins, directions, fits, conds, range_mm, data.poses)
+    # Each beam alone first: a bad reading shows in its own beam's residual, before the joint fit
+    # shares it out through the pose's common plane error.
+    _check_result(per_sensor, limits)
+    origins, directions, fits = _joint_refine(
+        data, np.array(origins), np.array(directions), lw, fits, tracker
+    )
+    cal = _assemble(origins, directions, fits, conds, range_mm, data.poses)
+    _check_result(cal, limits)
+    return cal
+
+
+def _assemble(origins, directions, fits, conds, range_mm, poses) -> Calibration:
+    return Calibration(
         SensorArray(np.array(origins), np.array(directions), tuple(range_mm)),
         float(np.sqrt(np.mean([f.rms_mm**2 for f in fits]))),
         float(max(conds)),
         "lsq",
-        data.poses,
+        poses,
         tuple(fits),
     )
-    _check_result(cal, limits)
-    return cal
 
 
 def _check_design(data: PlaneData, limits: CalibrationLimitsConfig) -> None:
@@ -179,6 +196,87 @@ def tilt_spread_deg(normals) -> np.ndarray:
     t = n - np.outer(n @ m, m)
     s = np.linalg.svd(t, compute_uv=False)
     return np.degrees(np.arcsin(np.clip(s[:2] / math.sqrt(len(n)), 0.0, 1.0)))
+
+
+@dataclass(frozen=True)
+class TrackerError:
+    """1-sigma errors: the tracker's plane distance (mm) and normal (deg, the tilt of the reported
+    normal about a random in-plane axis through the plate's point on the tool axis), and a reading (mm)."""
+
+    distance_mm: float = 0.005
+    normal_deg: float = 0.005
+    reading_mm: float = 0.001
+
+
+def _pose_covariances(normals, d, spots, tracker: TrackerError) -> np.ndarray:
+    """(poses, sensors, sensors) covariance of the plane equations' residuals at one pose.
+
+    A tracker plane tilted by w (in-plane, about the point c where the tool axis meets the plate)
+    and offset by e gives the equation of spot q the error w . (n x (q - c)) - e: common to all the
+    beams of a pose, and growing with the spot's distance from c. The readings add their own noise.
+    """
+    c = np.zeros_like(normals)
+    c[:, 2] = d / normals[:, 2]
+    lever = np.cross(normals[:, None, :], spots - c[:, None, :])  # (poses, sensors, 3), already in-plane
+    var_w = np.radians(tracker.normal_deg) ** 2 / 2.0  # per in-plane axis
+    n_s = spots.shape[1]
+    return (
+        var_w * np.einsum("kia,kja->kij", lever, lever)
+        + tracker.distance_mm**2 * np.ones((n_s, n_s))
+        + tracker.reading_mm**2 * np.eye(n_s)
+    )
+
+
+def _joint_refine(data: PlaneData, origins, directions, lw, fits, tracker: TrackerError | None):
+    """All beams at once, weighted by the per-pose covariance of the tracker's plane error
+    (generalized least squares: the 4 equations of one pose share that plane's error)."""
+    tracker = tracker or TrackerError()
+    normals, d, readings = data.normals, data.d, data.readings
+    n_s = readings.shape[1]
+    l0 = readings.mean(axis=0)
+    s0 = origins + l0[:, None] * directions
+    bases = [_tangent_basis(u) for u in directions]
+
+    def unpack(x):
+        x = x.reshape(n_s, 5)
+        u = np.stack([Rotation.from_rotvec(x[i, 3:] @ bases[i]).apply(directions[i]) for i in range(n_s)])
+        return x[:, :3], u
+
+    def spots_of(x):
+        s, u = unpack(x)
+        return s[None] + (readings - l0)[:, :, None] * u[None]
+
+    spots = spots_of(np.hstack([s0, np.zeros((n_s, 2))]).ravel())
+    whiten = np.linalg.inv(np.linalg.cholesky(_pose_covariances(normals, d, spots, tracker)))
+
+    def residual(x):
+        e = np.einsum("ka,kia->ki", normals, spots_of(x)) - d[:, None]
+        return np.einsum("kij,kj->ki", whiten, e).ravel()
+
+    x0 = np.hstack([s0, np.zeros((n_s, 2))]).ravel()
+    sol = least_squares(residual, x0, method="lm", x_scale=np.tile([1, 1, 1, 1e-3, 1e-3], n_s))
+    s, u = unpack(sol.x)
+    raw = np.einsum("ka,kia->ki", normals, spots_of(sol.x)) - d[:, None]
+    # Covariance from the weighted fit, scaled by the whitened residual when the data are noisier
+    # than the error model says (never below the model).
+    dof = max(sol.fun.size - sol.x.size, 1)
+    scale = max(float(sol.fun @ sol.fun) / dof, 1.0)
+    cov = scale * np.linalg.pinv(sol.jac.T @ sol.jac)
+    new_fits = []
+    for i in range(n_s):
+        ci = cov[5 * i : 5 * i + 5, 5 * i : 5 * i + 5]
+        du = np.stack([np.cross(b, u[i]) for b in bases[i]], axis=1)
+        jq = np.hstack([np.eye(3), (lw[i] - l0[i]) * du])
+        new_fits.append(
+            SensorFit(
+                rms_mm=float(np.sqrt(np.mean(raw[:, i] ** 2))),
+                max_residual_mm=float(np.max(np.abs(raw[:, i]))),
+                spot_sigma_mm=float(np.sqrt(np.trace(jq @ ci @ jq.T))),
+                direction_sigma_deg=float(np.degrees(np.sqrt(ci[3, 3] + ci[4, 4]))),
+                condition=fits[i].condition,
+            )
+        )
+    return list(s - l0[:, None] * u), list(u), new_fits
 
 
 def _design(normals, readings, l0) -> np.ndarray:
