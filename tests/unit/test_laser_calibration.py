@@ -203,3 +203,27 @@ def test_csv_columns_in_any_order():
     np.testing.assert_allclose(data.normals, [[0, 0, -1]])
     np.testing.assert_allclose(data.d, [-40.0])
     np.testing.assert_allclose(data.readings, [[91, 92, 93, 94]])
+
+
+def test_forty_poses_meet_the_targets_with_honest_sigmas(cfg, rig):
+    """40 poses to 20 deg, tracker 5 um / 0.005 deg, readings 1 um: spot <= 10 um, beam <= 0.05 deg,
+    and each beam's reported sigma matches its error (the tracker's plane error is in the model)."""
+    nominal, _, _ = rig
+    rng = np.random.default_rng(11)
+    plan = plan_poses(nominal, 40, tilt_max_deg=20.0, working_standoff_mm=85.0)
+    spots, angles, z = [], [], []
+    for _ in range(8):
+        truth = nominal.perturbed(0.2, 0.5, rng)
+        data = simulate_planes(SimulatedSensors(truth, 0.001, 0.0, rng), plan.poses, 0.005, 0.005, rng)
+        working = (85.0 - truth.origins[:, 2]) / truth.directions[:, 2]
+        cal = calibrate(data, RANGE, working_readings=working)
+        spot, ang = _errors(cal.sensors, truth, working)
+        spots += list(spot)
+        angles += list(ang)
+        z += list(spot / [f.spot_sigma_mm for f in cal.fits]) + list(
+            ang / [f.direction_sigma_deg for f in cal.fits]
+        )
+    assert np.sqrt(np.mean(np.square(spots))) < 0.010
+    assert np.sqrt(np.mean(np.square(angles))) < 0.02
+    # 3-D spot and 2-D direction errors over their 1-sigma (trace): RMS near 1 when honest.
+    assert 0.5 < np.sqrt(np.mean(np.square(z))) < 1.6
