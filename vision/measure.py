@@ -281,7 +281,7 @@ class PoseMeter:
                 self.velocity = result.plane.X0 - previous.X0
             return result
         t1 = time.perf_counter()
-        fit = self._pixel_stage(img, lr.plane, lr.plane, MAX_TRACK_PIXEL_JUMP_PX, 6)
+        fit = self._pixel_stage(img, lr.plane, lr.plane, MAX_TRACK_PIXEL_JUMP_PX, 3)
         plane = lr.plane if fit is None else fit.plane
         if fit is None:
             fit = self._fit_pixels(img, lr.plane, 0)

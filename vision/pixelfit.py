@@ -38,6 +38,7 @@ SECTORS = 16
 BAND_SIGMAS = 3.0  # the band around each edge reaches this many blur sigmas (plus BAND_EXTRA_PX)
 BAND_EXTRA_PX = 1.5
 REJECT_SIGMAS = 3.5
+MAX_PIXELS = 40000  # more only sharpens poses that are already far below a micrometre / 0.005 deg
 EDGE_ERROR_PX = 0.0015  # independent edge-position error per zone (print, lens, edge model), px
 ZONE_OUTLIER_SHARE = 0.02  # noise alone puts 0.05 % of pixels beyond 3.5 sigma
 _EPS = np.array([2e-5, 2e-5, 2e-3, 2e-3, 2e-6])
@@ -104,6 +105,8 @@ class _Pixels:
         h, w = img_shape
         inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
         key = np.unique(uv[inside, 1] * w + uv[inside, 0])
+        if key.size > MAX_PIXELS:  # near range: a regular subset keeps the time bounded
+            key = key[:: int(np.ceil(key.size / MAX_PIXELS))]
         self.v, self.u = np.divmod(key, w)
         self.index = key
         pts = np.stack([self.u, self.v], axis=-1).astype(float)
