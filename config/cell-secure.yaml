@@ -29,6 +29,8 @@ camera:
   width: 2048
   height: 1536
   distance_mm: 4000.0         # on the nacelle axis, x in frame B, looking along -X_B
+  noise_grey: 2.0             # expected sensor noise, grey levels (simulator, Cramer-Rao bound)
+  blur_px: 1.0                # expected optical blur sigma, px (the pose fit measures its own)
 
 target:
   ring_edges_mm: [15.0, 30.0, 45.0, 60.0, 75.0]   # black centre disc ... black outer ring
