@@ -38,6 +38,16 @@ class CameraConfig(Section):
         "frames "
         "and whenever tracking is lost; in between it tracks from the previous frame.",
     )
+    noise_grey: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = Field(
+        2.0,
+        description="Expected sensor noise (1 sigma, grey levels): the simulator's default and the bench's "
+        "Cramer-Rao bound (the pose fit measures the noise on every frame).",
+    )
+    blur_px: Annotated[float, Field(ge=0, le=20, allow_inf_nan=False)] = Field(
+        1.0,
+        description="Expected optical blur (Gaussian sigma, px): the simulator's default and the pose fit's "
+        "starting value.",
+    )
 
 
 class TargetConfig(Section):

@@ -53,9 +53,15 @@ class NormalValidityConfig(Section):
 
     max_residual_mm: PositiveFloat = Field(
         0.02,
-        description="Largest RMS distance of the spots from the fitted model (plane or curved), mm; "
-        "above it a "
-        "beam hit a hole, a fastener head or the panel is more curved than the model.",
+        description="Largest RMS distance of the spots from the fitted model (plane or curved), mm, beyond "
+        "what a panel of min_radius_mm explains; above it a beam hit a hole or a fastener head, or the "
+        "panel is more curved than allowed.",
+    )
+    min_radius_mm: PositiveFloat = Field(
+        2000.0,
+        description="Smallest radius of curvature of the panels (cylinders, spheres, either sign), mm: the "
+        "plane residual such a panel gives at the measured spots is allowed on top of max_residual_mm "
+        "(R2000 is ordinary fuselage skin).",
     )
     max_tilt_deg: PositiveFloat = Field(
         15.0, description="Largest tilt between +Z_tool and the normal that is still trusted, degrees."
