@@ -18,7 +18,8 @@
   the SYNC: sent here at the absolute deadline, or, with the kernel-timed SYNC, read back.
 - feedback: positions and statuswords; following error against the target applied at the SYNC each
   TPDO answers. supervision: gateway.supervision; a fault ramps every axis to a stop along the path
-  together (the coupled sliders B1 and B2 never diverge from the plan), state FAULT with the cause.
+  together, state FAULT with the cause. The scissor's sliders B1 and B2 are coupled: when one
+  drive drops out (its own quick stop), the other follows it at the planned difference.
 - snapshot: an immutable `Snapshot` of the cycle's outcome, which status readers take without a lock.
 
 Late and lost cycles are safe by design. A drive latches, at each SYNC, the last target it
@@ -68,6 +69,7 @@ _SETTLE_S = 5.0
 _STATUS_WINDOW = 2048
 _COMMAND_TIMEOUT_S = 5.0
 _ACTUAL_HISTORY = 1024
+_B1, _B2 = AXIS_NAMES.index("B1"), AXIS_NAMES.index("B2")
 
 
 class CommandError(ValueError):
@@ -364,6 +366,7 @@ class RtLoop:
                     held_axis = self.override[i]
                     cmd[i] = round((q[i] if held_axis is None else held_axis) * self.cpu[i])
                 # else: keep the last good target on this axis; the fault below stops the rest
+            self._couple_sliders(q, cmd)
             self._advance_job()
         else:  # the same targets again (see the module docstring); a disabled axis follows itself
             bad = None
@@ -469,6 +472,18 @@ class RtLoop:
         self.cycle += 1
         self.snapshot_now = self._snapshot(deadline, held)
         return nxt
+
+    def _couple_sliders(self, q, cmd: list[int]) -> None:
+        """The scissor's two sliders B1 and B2 are one mechanism: when one drive is out (faulted,
+        disabled, braking on its own ramp), the other follows its actual position at the plan's
+        difference, so the platform's pitch stays the planned one while both come to rest."""
+        i, j = _B1, _B2
+        if self.enabled[i] == self.enabled[j]:
+            return
+        out, follower = (i, j) if not self.enabled[i] else (j, i)
+        planned = q[follower] - q[out]
+        actual = self.master.links[out].actual / self.cpu[out]
+        cmd[follower] = round((actual + planned) * self.cpu[follower])
 
     def _snapshot(self, deadline: int, held: bool) -> Snapshot:
         links = self.master.links

@@ -26,10 +26,10 @@ class Playback:
         self.name = name
         self.q = np.asarray(plan.q, dtype=float).tolist()
         self.pose = np.asarray(plan.pose, dtype=float).tolist()
+        self.n = len(self.q)
         progress = getattr(plan, "progress", None)  # a stand-in plan may have none: the index share
         share = np.linspace(0.0, 1.0, self.n) if progress is None else np.asarray(progress)
         self._progress = share.tolist()
-        self.n = len(self.q)
         self.step = cycle_s / float(plan.dt)
         self.u = float(start_index)
         self.rate = 1.0

@@ -372,3 +372,28 @@ def test_a_stalled_loop_at_09_vmax_never_faults_a_drive(cell, cycles):
     # the record shows the stall: a SYNC that late, or cycle slots skipped
     late_ms = rows["jitter_us"].max() / 1e3 + 1e3 * (np.diff(rows["t_s"]).max() - cfg.cycle_s)
     assert late_ms >= 0.8 * cycles * cfg.cycle_ms, late_ms
+
+
+@pytest.mark.parametrize("faulted", ["B1", "B2"])
+def test_a_faulted_slider_stops_its_partner_at_the_planned_pitch(cell, faulted):
+    """B1 and B2 drive one scissor: a fault of either one must not let the other run on and tilt
+    the platform. Both move in parallel at 0.9 vmax (a constant planned difference); through the
+    fault and both stops, their actual difference stays within 0.5 mm of the plan's."""
+    wide = {
+        n: {"following_error_window": 50 * a.following_error_window} for n, a in load_config().axes.items()
+    }
+    cfg, drives, gw = cell(axes=wide)
+    loop = gw.loop
+    plan = fast_line(cfg, loop.current_q(), 0.9, 3.0)
+    loop.start_job(Job("fast", [plan], id=1))
+    wait_for(lambda: loop.playback.u > 900)  # at full speed
+    drives[faulted].write(0x2000, 4, 0x5441)  # the drive faults and brakes on its own ramp
+    wait_for(lambda: loop.state == "FAULT")
+    wait_for(lambda: loop.playback is None or loop.playback.stopped)
+    time.sleep(0.5)  # both at rest
+    gw.record.flush()
+    _, rows, _ = read_record(gw.record.path)
+    cpu = cfg.axes["B1"].counts_per_unit
+    diff = (rows["actual"][:, 2] - rows["actual"][:, 3]) / cpu
+    planned = plan.q[0, 2] - plan.q[0, 3]
+    assert np.abs(diff - planned).max() <= 0.5, np.abs(diff - planned).max()
