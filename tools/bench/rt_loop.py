@@ -21,6 +21,13 @@ took from this machine during the measurement (/proc/stat steal; null where ther
 read): on a virtual machine the SYNCs that went late or missing are mostly there. The virtual
 bus has no bit time: the bus budget (gateway.busload) is reported beside, and says 1 ms does not
 fit five axes on 1 Mbit/s.
+
+The machine's own limit, side by side: cyclictest (Debian rt-tests) runs at the same period and
+SCHED_FIFO priority for the same time right before and right after the loop, and each cycle's
+object gets `cyclictest` ({"before", "after"}: p50/p99/max wake-up latency, us, and the wake-ups
+later than a quarter period), `p99_ratio` (the loop's p99 jitter over cyclictest's larger p99)
+and `late_budget` (twice cyclictest's late wake-ups plus 3, against the loop's late + missed).
+Without cyclictest on the PATH those fields are null.
 """
 
 from __future__ import annotations
@@ -28,7 +35,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
+import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -182,6 +192,55 @@ def run(
     }
 
 
+def cyclictest(period_us: float, priority: int, seconds: float) -> dict | None:
+    """cyclictest's wake-up latency at this period and priority (None if it is not installed)."""
+    exe = shutil.which("cyclictest")
+    if exe is None:
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "ct.json"
+        cmd = [exe, "-q", "-m", "-t1", "-i", str(round(period_us)), "-D", str(max(1, round(seconds)))]
+        cmd += ["-h", str(max(1000, 20 * round(period_us))), f"--json={out}"]
+        if priority > 0:
+            cmd += ["-p", str(priority)]
+        subprocess.run(cmd, capture_output=True, check=False, timeout=seconds + 30)
+        if not out.exists():
+            return None
+        hist = json.loads(out.read_text())["thread"]["0"]["histogram"]
+    lat = np.repeat(np.array([int(k) for k in hist], float), [int(v) for v in hist.values()])
+    if not len(lat):
+        return None
+    return {
+        "p50_us": float(np.percentile(lat, 50)),
+        "p99_us": float(np.percentile(lat, 99)),
+        "max_us": float(lat.max()),
+        "late": int((lat > period_us / 4).sum()),
+        "samples": len(lat),
+    }
+
+
+def side_by_side(loop: dict, before: dict | None, after: dict | None) -> dict:
+    """The loop's figures against cyclictest's in the same run."""
+    ct = [c for c in (before, after) if c is not None]
+    if not ct:
+        return {"cyclictest": None, "p99_ratio": None, "late_budget": None}
+    p99 = max(c["p99_us"] for c in ct)
+    late = max(c["late"] for c in ct)
+    return {
+        "cyclictest": {"before": before, "after": after},
+        "p99_ratio": loop["jitter_us"]["p99"] / p99 if p99 > 0 else None,
+        "late_budget": {"loop_late_missed": loop["late"] + loop["missed"], "allowed": 2 * late + 3},
+    }
+
+
+def run_side_by_side(cycle_ms: float, seconds: float, priority: int, *args) -> dict:
+    ct_seconds = min(seconds, 30.0)
+    before = cyclictest(cycle_ms * 1000, priority, ct_seconds)
+    loop = run(cycle_ms, seconds, priority, *args)
+    after = cyclictest(cycle_ms * 1000, priority, ct_seconds)
+    return {**loop, **side_by_side(loop, before, after)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -227,7 +286,7 @@ def main() -> None:
         args.trace.mkdir(parents=True, exist_ok=True)
     try:
         out = {
-            f"{c:g}ms": run(
+            f"{c:g}ms": run_side_by_side(
                 c,
                 args.seconds,
                 args.rt_priority,
