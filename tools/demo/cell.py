@@ -127,6 +127,7 @@ def run_once(
             q_end = JointSpace(cfg.axes).from_counts(counts)
             distance, angle = CellPlant(cfg, error).error_to(q_end, load_path(cfg)[-1])
             corrections = int(status.corrections.get("applied", 0))
+            final = status.corrections.get("final")
         finally:
             for p in [*procs, daemon, *([drives] if drives else [])]:
                 _stop(p)
@@ -135,6 +136,7 @@ def run_once(
             "final_position_error_mm": distance,
             "final_angle_error_deg": angle,
             "corrections": corrections,
+            "final_alignment": final,
             "job": status.job.state if status.job else None,
             "fault": status.fault.message if status.fault else None,
             **record_figures(cfg, header, cycles, events),
@@ -242,6 +244,15 @@ def _wait_first_pose(cfg: CellConfig, procs: list[subprocess.Popen], timeout_s: 
         session.close()
 
 
+def _final_done(status) -> bool:
+    """The final alignment at rest (correction.final_align) has ended, or will not run."""
+    c = status.corrections
+    if not (c.get("estimate") or {}).get("trusted"):
+        return True
+    final = c.get("final")
+    return bool(final) and final["state"] in ("done", "failed")
+
+
 def _wait_job(client: DaemonClient, job_id: int, timeout_s: float, log) -> object:
     deadline = time.monotonic() + timeout_s
     last = -1.0
@@ -250,7 +261,9 @@ def _wait_job(client: DaemonClient, job_id: int, timeout_s: float, log) -> objec
         job = status.job
         if job is None or job.id != job_id:
             continue
-        if job.state in ("completed", "aborted", "faulted"):
+        if job.state in ("aborted", "faulted") or status.fault is not None:
+            return status
+        if job.state == "completed" and status.state == "IDLE" and _final_done(status):
             return status
         progress = job.progress or 0.0
         if progress - last >= 0.1:
