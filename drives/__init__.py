@@ -1,4 +1,4 @@
-"""Simulated CiA 402 servo drives on CANopen (python canopen LocalNode), and the simulated cell's plant.
+"""Simulated CiA 402 servo drives on CANopen (python canopen LocalNode).
 
 `DriveSet(cfg, bus)` runs one `SimDrive` per configured axis on one python-can bus, in-process
 (python-can `virtual`) or as the `cellgate drives` process (SocketCAN vcan0 or the virtual bus).

@@ -6,12 +6,12 @@ import json
 import math
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import can
 import canopen
 
-from gateway.canbus import open_bus
 from gateway.config import AXIS_NAMES, PROJECT_CONFIG_DIR, CellConfig
 
 from .drive import FOREVER, SimDrive
@@ -31,17 +31,18 @@ class DriveSet:
     """The cell's simulated drives, one per configured axis, sharing one bus connection.
 
     `bus` is a python-can bus (each process or in-process user needs its own bus object on the
-    virtual interface, since a bus does not receive its own frames); None opens one from `cfg.can`.
+    virtual interface, since a bus does not receive its own frames), or a function that opens one
+    at start(), e.g. `lambda: gateway.canbus.open_bus(cfg.can)`; such a bus is shut down at stop().
 
     >>> drives = DriveSet(cfg, can.Bus(interface="virtual", channel="cellgate"))
     >>> drives.start(); drives["X"].state; drives.stop()
     """
 
-    def __init__(self, cfg: CellConfig, bus: can.BusABC | None = None):
+    def __init__(self, cfg: CellConfig, bus: can.BusABC | Callable[[], can.BusABC]):
         self.cfg = cfg
         eds = eds_path(cfg)
-        self._own_bus = bus is None
-        self.bus = bus
+        self._open_bus = None if isinstance(bus, can.BusABC) else bus
+        self.bus = bus if self._open_bus is None else None
         self.drives = {
             name: SimDrive(name, axis, cfg.drives, cfg.cycle_s, eds) for name, axis in cfg.axes.items()
         }
@@ -66,8 +67,8 @@ class DriveSet:
 
     def start(self) -> DriveSet:
         """Connect, boot every node (boot-up message, heartbeat) and start the drives' clock."""
-        if self.bus is None:
-            self.bus = open_bus(self.cfg.can)
+        if self._open_bus is not None:
+            self.bus = self._open_bus()
         self.network = canopen.Network(self.bus)
         self.network.NOTIFIER_CYCLE = 0.1  # the receive thread notices stop() within 0.1 s
         self.network.connect()
@@ -91,7 +92,7 @@ class DriveSet:
         for drive in self:
             drive.detach()
         if self.network is not None:
-            if self._own_bus:
+            if self._open_bus is not None:
                 self.bus.shutdown()
                 self.bus = None
             self.network = None

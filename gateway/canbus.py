@@ -5,7 +5,7 @@ Interfaces (`can.interface`):
 - `socketcan`: Linux SocketCAN (vcan0, can0).
 - `udp_multicast`: python-can's bus between processes on one host without SocketCAN. Its frames
   are IPv4 multicast datagrams, which would leave the machine on any real interface, so it opens
-  only inside a network namespace that holds loopback alone (`python tools/netns.py -- CMD`).
+  only inside a network namespace that holds loopback alone (`python -m cellgate.netns -- CMD`).
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ def open_bus(cfg: CanConfig) -> can.BusABC:
         if others:
             raise ValueError(
                 "can: udp_multicast runs only in a network namespace with loopback alone (its multicast "
-                f"would leave the machine through {', '.join(others)}); run under `python tools/netns.py --`"
+                f"would leave the machine through {', '.join(others)}); "
+                "run under `python -m cellgate.netns --`"
             )
     try:
         bus = can.Bus(interface=cfg.interface, channel=cfg.channel)

@@ -1,1 +1,4 @@
-"""cellgate tools: the command line, the vcan (User-Mode Linux) harness, benchmarks."""
+"""Developer tools of a checkout, not installed: benchmarks and the vcan (User-Mode Linux) harness.
+
+The command line in tools/cli/ installs as the package `cellgate` (pyproject: package-dir).
+"""

@@ -12,8 +12,9 @@ import yaml
 from pydantic import BaseModel, ValidationError
 
 from .cell import CellConfig
+from .data import data_dir
 
-PROJECT_CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
+PROJECT_CONFIG_DIR = data_dir()
 DEFAULT_CONFIG = PROJECT_CONFIG_DIR / "cell.yaml"
 
 

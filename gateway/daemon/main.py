@@ -54,25 +54,16 @@ def setup_logging(level: int = logging.INFO) -> None:
     logging.getLogger("can").setLevel(logging.WARNING)
 
 
-def run_daemon(cfg: CellConfig, stop: threading.Event | None = None, sim_drives: bool = False) -> int:
+def run_daemon(cfg: CellConfig, stop: threading.Event | None = None, drives=None) -> int:
     """Run until `stop` is set or SIGTERM/SIGINT arrives; returns the exit status.
 
-    sim_drives: also run the simulated drives in this process on python-can's virtual bus (the
-    whole cell on a machine without CAN, e.g. for `cellgate job` and `cellgate status` trials).
+    drives: simulated drives already running in this process (`cellgate run --sim-drives`: the
+    whole cell on a machine without CAN); their `stop()` is called after the gateway has closed.
     """
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
-    drives = None
-    if sim_drives:
-        import can
-
-        from drives.driveset import DriveSet
-
-        if cfg.can.interface != "virtual":
-            raise ValueError(f"--sim-drives needs can.interface virtual, not {cfg.can.interface}")
-        drives = DriveSet(cfg, can.Bus(interface="virtual", channel=cfg.can.channel)).start()
     gateway = Gateway(cfg)
     service = session = corrections = None
     try:

@@ -160,9 +160,12 @@ class DrivesProcess:
         self._cond = threading.Condition()
 
     def start(self, timeout: float = 60.0) -> DrivesProcess:
-        cmd = [sys.executable, "-m", "tools.cli.main", "drives", "--bus", "socketcan:vcan0"]
+        cmd = [sys.executable, "-m", "cellgate.main", "drives", "--bus", "socketcan:vcan0"]
         cmd += ["--cycle-ms", str(CYCLE_MS), *(["--config", self.config] if self.config else []), *self.args]
-        env = {**os.environ, "PYTHONPATH": str(REPO)}
+        env = {
+            **os.environ,
+            "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])),
+        }
         self._err = self.log.open("wb")
         self.proc = subprocess.Popen(
             cmd, cwd=REPO, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._err, text=True

@@ -86,7 +86,7 @@ def cell(tmp_path):
     drives = DrivesProcess([], log=tmp_path / "drives.err", config=str(cfg_path)).start()
     log = (tmp_path / "daemon.err").open("w+")
     daemon = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli.main", "run", "--config", str(cfg_path)], cwd=REPO, stderr=log
+        [sys.executable, "-m", "cellgate.main", "run", "--config", str(cfg_path)], cwd=REPO, stderr=log
     )
     deadline = time.monotonic() + 90
     while '"msg": "ready"' not in (tmp_path / "daemon.err").read_text():
@@ -138,7 +138,7 @@ def test_job_streams_sync_and_every_rpdo_every_cycle(candump, cell):
         [
             sys.executable,
             "-m",
-            "tools.cli.main",
+            "cellgate.main",
             "job",
             "start",
             "--path",

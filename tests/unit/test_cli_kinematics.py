@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
+from cellgate.main import main
 from gateway.kinematics import PosePlatform
-from tools.cli.main import main
 
 POSE = ["1562.2", "62.3", "1159.6", "-2.27", "2"]
 
@@ -81,7 +81,7 @@ def test_bad_input_is_one_line_and_exit_2(capsys, argv, needle):
 
 def test_console_script_entry_point():
     """The installed `cellgate` entry point answers (the module path in pyproject is right)."""
-    entry = "import sys; from tools.cli.main import main; sys.exit(main())"
+    entry = "import sys; from cellgate.main import main; sys.exit(main())"
     res = subprocess.run(
         [sys.executable, "-c", entry, "ik", "--json", *POSE], capture_output=True, text=True, check=False
     )

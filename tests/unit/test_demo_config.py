@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from cellgate.demo.cell import demo_config
 from gateway.canbus import MULTICAST_GROUP
 from gateway.config import load_config
-from tools.demo.cell import demo_config
 
 
 def test_demo_config_bus_follows_where_the_drives_run(tmp_path):

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from tools.cli.main import main
+from cellgate.main import main
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -39,9 +39,12 @@ def test_malformed_bus_flag_is_a_usage_error():
 
 
 def test_process_ready_control_and_sigterm():
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])),
+    }
     proc = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli.main", "drives", "--silence", "C"],
+        [sys.executable, "-m", "cellgate.main", "drives", "--silence", "C"],
         cwd=REPO,
         env=env,
         stdin=subprocess.PIPE,
@@ -79,7 +82,7 @@ import subprocess, sys, canopen
 from gateway.canbus import open_bus
 from gateway.config.bus import CanConfig
 cfg = CanConfig(interface="udp_multicast", channel="239.74.163.2")
-cmd = [sys.executable, "-m", "tools.cli.main", "drives", "--bus", "udp_multicast:239.74.163.2"]
+cmd = [sys.executable, "-m", "cellgate.main", "drives", "--bus", "udp_multicast:239.74.163.2"]
 drives = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
 assert drives.stdout.readline().startswith('{"ready": true')
 net = canopen.Network(open_bus(cfg)); net.connect()
@@ -90,14 +93,17 @@ net.disconnect(); drives.terminate(); sys.exit(drives.wait(10))
 
 
 def test_drives_process_answers_sdo_over_udp_multicast_in_a_private_namespace():
-    from tools import netns
+    from cellgate import netns
 
     if not netns.available():
         pytest.skip("no loopback-only network namespace here (needs root or user namespaces)")
     out = subprocess.run(
         netns.command([sys.executable, "-c", _SDO_OVER_MULTICAST]),
         cwd=REPO,
-        env={**os.environ, "PYTHONPATH": str(REPO)},
+        env={
+            **os.environ,
+            "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])),
+        },
         capture_output=True,
         text=True,
         timeout=60,

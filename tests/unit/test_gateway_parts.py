@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from cellgate.commands.candump import Decoder, read_log
 from gateway.busload import BusLoadError, bus_load, check_bus_load, frame_bits
 from gateway.config import AXIS_NAMES, load_config
 from gateway.daemon.service import parse_request
@@ -19,7 +20,6 @@ from gateway.messaging import MessageError
 from gateway.record import CYCLE_DTYPE, RunRecord, read_record
 from gateway.rt.motion import Playback, stop_cycles
 from gateway.trajectory import plan_joint_move
-from tools.cli.commands.candump import Decoder, read_log
 
 
 def test_frame_bits_match_the_brief():

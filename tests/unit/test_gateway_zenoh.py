@@ -21,7 +21,7 @@ import yaml
 from gateway.config import PROJECT_CONFIG_DIR, load_config
 from gateway.daemon.client import DaemonClient, DaemonError
 
-CELLGATE = [sys.executable, "-m", "tools.cli.main"]
+CELLGATE = [sys.executable, "-m", "cellgate.main"]
 ROOT = Path(__file__).resolve().parents[2]
 
 

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from tools.cli.main import main
+from cellgate.main import main
 
 
 def _run(capsys, *argv) -> tuple[int, str, str]:

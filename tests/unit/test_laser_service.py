@@ -105,8 +105,8 @@ def test_service_polls_a_driver_and_publishes_both(zcfg):
 def test_cli_simulator_publishes_raw_readings(zcfg, tmp_path):
     import yaml
 
+    from cellgate.main import main
     from gateway.config import DEFAULT_CONFIG
-    from tools.cli.main import main
 
     data = yaml.safe_load(DEFAULT_CONFIG.read_text())
     data["zenoh"]["endpoint"] = zcfg.zenoh.endpoint

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from drives.plant import CalibrationError, CellPlant
+from cellgate.demo.plant import CalibrationError, CellPlant
 from gateway.trajectory import plan_path
 from gateway.trajectory.path import load_path
 

@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from cellgate.main import main
 from gateway.kinematics import KinematicsError, PosePlatform
 from gateway.trajectory import PathError, TrajectoryError, parse_path, plan_path
 from gateway.trajectory.path import (
@@ -20,7 +21,6 @@ from gateway.trajectory.path import (
     pose_transforms,
     transforms_to_poses,
 )
-from tools.cli.main import main
 
 GOOD = "x_mm,z_mm,alpha_deg\n0,0,0\n500,10,0.5\n1000,0,0\n"
 

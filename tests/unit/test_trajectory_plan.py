@@ -10,10 +10,10 @@ import math
 import numpy as np
 import pytest
 
+from cellgate.main import main
 from gateway.config import AXIS_NAMES
 from gateway.kinematics import PosePlatform
 from gateway.trajectory import plan_path, read_path
-from tools.cli.main import main
 
 TOL = 1e-6  # relative: round-off of third differences of float64 targets (and of 12-decimal CSV values)
 BRIEF_COLUMNS = (

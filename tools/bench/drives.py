@@ -168,7 +168,7 @@ def bench_vcan(seconds: float) -> dict:
     """Inside UML: `cellgate drives` as its own process on vcan0, this process as the SYNC master."""
     cfg = load_config()
     tpdo_ids = {0x180 + a.node_id for _, a in cfg.axes.items()}
-    from tools.cli.commands.drives import spawn
+    from cellgate.commands.drives import spawn
 
     proc, _ = spawn(["--bus", "socketcan:vcan0"])
     try:
@@ -188,7 +188,10 @@ def bench_uml(seconds: float) -> dict:
     if reason is not None:
         return {"skipped": reason}
     cmd = [sys.executable, str(Path(__file__).resolve()), "--inside", "--seconds", str(seconds)]
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])),
+    }
     result = vcan.run(cmd, cwd=REPO, env=env, timeout=600)
     try:
         return json.loads(result.stdout.strip().splitlines()[-1])["uml_vcan"]

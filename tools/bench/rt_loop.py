@@ -6,7 +6,7 @@
 For each cycle (2 ms, then 1 ms) the gateway's own Master and RtLoop boot, configure and enable the
 simulated drives, then stream moves back and forth on every axis for N seconds (default 60). The drives
 run as a separate `cellgate drives` process on python-can's udp_multicast bus, inside a network
-namespace that holds loopback alone (tools/netns.py; the benchmark re-executes itself there), as
+namespace that holds loopback alone (cellgate.netns; the benchmark re-executes itself there), as
 they would on a real bus: their Python work does not compete for the loop's GIL. `--drives
 thread` (or where no namespace can be made) puts them in this process on the virtual bus.
 Prints one JSON object:
@@ -38,6 +38,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from cellgate import netns
+from cellgate.commands.drives import spawn
 from drives.driveset import DriveSet
 from gateway.busload import bus_load
 from gateway.canbus import MULTICAST_GROUP, foreign_interfaces
@@ -48,8 +50,6 @@ from gateway.rt.clock import set_threads_realtime
 from gateway.rt.loop import Job, RtLoop
 from gateway.rt.stats import CycleStats
 from gateway.trajectory import Plan, plan_joint_move
-from tools import netns
-from tools.cli.commands.drives import spawn
 
 SYNC_LOSS_PERIODS = 1000
 

@@ -10,7 +10,7 @@ from ..common import CliError, add_config, add_json, config_of, emit, table
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from tools.demo.camera_feed import error_args
+    from ..demo.camera_feed import error_args
 
     p = sub.add_parser(
         "demo",
@@ -45,16 +45,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run_demo(args: argparse.Namespace) -> int:
     from gateway.canbus import foreign_interfaces
-    from tools import netns
-    from tools.demo.camera_feed import error_of
-    from tools.demo.cell import run_once
+
+    from .. import netns
+    from ..demo.camera_feed import error_of
+    from ..demo.cell import run_once
 
     cfg = config_of(args)
     error = error_of(args)
     if args.drives != "daemon" and foreign_interfaces():  # not in a loopback-only namespace yet
         if netns.available():
             # the same command line again inside; argparse takes the last --drives
-            return netns.run([sys.executable, "-m", "tools.cli.main", *sys.argv[1:], "--drives", "process"])
+            return netns.run([sys.executable, "-m", "cellgate.main", *sys.argv[1:], "--drives", "process"])
         if args.drives == "process":
             raise CliError("--drives process: no loopback-only network namespace can be made here")
         args.drives = "daemon"

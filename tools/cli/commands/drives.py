@@ -10,12 +10,10 @@ from __future__ import annotations
 import argparse
 import gc
 import json
-import os
 import signal
 import subprocess
 import sys
 import threading
-from pathlib import Path
 
 from gateway.config.bus import BUS_INTERFACES
 
@@ -83,6 +81,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from drives import DriveSet
+    from gateway.canbus import open_bus
     from gateway.config import load_config
 
     cfg = config_of(args)
@@ -100,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
     commands += [f"drop {n} {v}" for n, v in args.drop_tpdo]
     commands += [f"fault {n} {v}" for n, v in args.fault]
 
-    drives = DriveSet(cfg)
+    drives = DriveSet(cfg, lambda: open_bus(cfg.can))
     for line in commands + [f"silence {n} on" for n in args.silence]:  # bad flags: exit 2, bus untouched
         _check(drives, line)
     for node in args.silence:
@@ -133,11 +132,8 @@ def run(args: argparse.Namespace) -> int:
 def spawn(args: list[str]) -> tuple[subprocess.Popen, dict]:
     """`cellgate drives ARGS` as a child process (stdin: runtime control, stdout: its replies), once
     it is ready: (process, its ready line). RuntimeError if it exits or says something else first."""
-    root = Path(__file__).resolve().parents[3]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli.main", "drives", *args],
-        cwd=root,
-        env={**os.environ, "PYTHONPATH": str(root)},
+        [sys.executable, "-m", "cellgate.main", "drives", *args],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         text=True,

@@ -43,6 +43,17 @@ def run(args: argparse.Namespace) -> int:
         cfg = load_config(args.config, overrides={"gateway": {"rt_priority": args.rt_priority}})
     setup_logging()
     try:
-        return run_daemon(cfg, sim_drives=args.sim_drives)
+        return run_daemon(cfg, drives=_sim_drives(cfg) if args.sim_drives else None)
     except (MasterError, TimeoutError) as exc:
         raise CliError(str(exc)) from None
+
+
+def _sim_drives(cfg):
+    """The simulated drives, running in this process on python-can's virtual bus."""
+    import can
+
+    from drives import DriveSet
+
+    if cfg.can.interface != "virtual":
+        raise CliError(f"--sim-drives needs can.interface virtual, not {cfg.can.interface}")
+    return DriveSet(cfg, can.Bus(interface="virtual", channel=cfg.can.channel)).start()

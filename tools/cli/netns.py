@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Run a command in a private network namespace that holds loopback alone, with multicast on it.
 
-    python tools/netns.py -- CMD [ARG ...]
+    python -m cellgate.netns -- CMD [ARG ...]
 
 python-can's `udp_multicast` bus connects processes on a host without SocketCAN (the simulated
 drives in one process, the gateway in another), but its IPv4 multicast would leave the machine on

@@ -1,9 +1,9 @@
 """The plant-driven camera: renders what the real camera would see, from the drives' actual positions.
 
-    python -m tools.demo.camera_feed --config CFG [--yaw-error DEG] [--pitch-error DEG] [--offset MM MM MM]
+    python -m cellgate.demo.camera_feed --config CFG [--yaw-error DEG] [--pitch-error DEG] [--offset MM MM MM]
 
 It follows the gateway's status (the axes' actual counts and the status stamp), turns them into the
-true target pose in the real nacelle frame (drives.plant.CellPlant) and publishes a rendered frame
+true target pose in the real nacelle frame (cellgate.demo.plant.CellPlant) and publishes a rendered frame
 on cell/<id>/camera/image stamped with the time those positions were read, at camera.rate_hz or
 as fast as this machine renders them, whichever is slower; each frame shows the newest status.
 """
@@ -18,12 +18,13 @@ import time
 
 import numpy as np
 
-from drives.plant import CalibrationError, CellPlant
 from gateway.config import AXIS_NAMES, load_config
 from gateway.messaging import KeySpace, MessageError, decode, open_session
 from gateway.messaging.gateway import GatewayStatus
 from vision.render import Effects
 from vision.sim_camera import CameraSimulator
+
+from .plant import CalibrationError, CellPlant
 
 
 def error_args(parser: argparse.ArgumentParser) -> None:

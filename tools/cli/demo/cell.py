@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from drives.plant import CalibrationError, CellPlant
 from gateway.canbus import MULTICAST_GROUP
 from gateway.config import AXIS_NAMES, CellConfig, load_config
 from gateway.daemon.client import DaemonClient, DaemonError
@@ -24,6 +23,8 @@ from gateway.kinematics import JointSpace
 from gateway.messaging import KeySpace, open_session
 from gateway.record import STATES, latest_record, read_record
 from gateway.trajectory.path import load_path
+
+from .plant import CalibrationError, CellPlant
 
 CAMERA_RATE_HZ = 2.0
 """Frame rate of the demo's simulated camera: rendering is the costliest part of the simulation and
@@ -100,7 +101,7 @@ def run_once(
         cfg_path = demo_config(base, workdir, drives_process)
         cfg = load_config(cfg_path)
         # The daemon is a process of its own, as on the cell PC: nothing here shares its GIL.
-        run = ["tools.cli.main", "run", "--config", str(cfg_path)]
+        run = ["cellgate.main", "run", "--config", str(cfg_path)]
         drives = None
         if drives_process:
             # A real drive answers within its cycle whatever the PC does: the simulator gets a real-time
@@ -109,7 +110,7 @@ def run_once(
             drives = _spawn(
                 workdir,
                 "drives",
-                ["tools.cli.main", "drives", "--config", str(cfg_path)],
+                ["cellgate.main", "drives", "--config", str(cfg_path)],
                 fifo=cfg.gateway.rt_priority - 5,
             )
         daemon = _spawn(workdir, "gateway", run if drives_process else [*run, "--sim-drives"])
@@ -219,8 +220,8 @@ def _start_vision(cfg_path: Path, error: CalibrationError, workdir: Path) -> lis
     err += [str(v) for v in error.offset_mm]
     # Below the gateway's priority, as on a cell PC where the motion loop comes first.
     return [
-        _spawn(workdir, "vision", ["tools.cli.main", "vision", "--config", str(cfg_path)], nice=10),
-        _spawn(workdir, "camera", ["tools.demo.camera_feed", "--config", str(cfg_path), *err], nice=10),
+        _spawn(workdir, "vision", ["cellgate.main", "vision", "--config", str(cfg_path)], nice=10),
+        _spawn(workdir, "camera", ["cellgate.demo.camera_feed", "--config", str(cfg_path), *err], nice=10),
     ]
 
 
