@@ -378,8 +378,8 @@ class SimDrive:
             try:
                 obj = self.od[obj_index]
                 var = obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[obj_sub]
-            except KeyError:
-                raise SdoAbortedError(_ABORT_MAPPING) from None
+            except KeyError as exc:
+                raise SdoAbortedError(_ABORT_MAPPING) from exc
             if not var.pdo_mappable or size != len(var):
                 raise SdoAbortedError(_ABORT_MAPPING)
             bits += size

@@ -37,6 +37,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from gateway.config.laser import LaserConfig
+from gateway.errors import CellgateError
 from gateway.kinematics import KinematicsError, PosePlatform
 from gateway.messaging import KeySpace, MessageError, decode
 from gateway.messaging.laser import LaserNormal
@@ -44,7 +45,7 @@ from gateway.messaging.laser import LaserNormal
 log = logging.getLogger(__name__)
 
 
-class AlignError(ValueError):
+class AlignError(CellgateError, ValueError):
     """The alignment cannot be done (unreachable orientation, implausible step); one line, why."""
 
 

@@ -11,10 +11,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from gateway.config import AXIS_NAMES, CellConfig
+from gateway.errors import CellgateError
 from gateway.master.layout import LAYOUTS, PdoLayout
 
 
-class BusLoadError(ValueError):
+class BusLoadError(CellgateError, ValueError):
     """The configured cycle does not fit the bus; the message carries the arithmetic."""
 
 

@@ -35,7 +35,7 @@ def open_bus(cfg: CanConfig) -> can.BusABC:
         bus = can.Bus(interface=cfg.interface, channel=cfg.channel)
     except (OSError, can.CanError, ImportError) as exc:
         why = getattr(exc, "strerror", None) or str(exc)
-        raise ValueError(f"can: cannot open {cfg.interface}:{cfg.channel}: {why}") from None
+        raise ValueError(f"can: cannot open {cfg.interface}:{cfg.channel}: {why}") from exc
     enlarge_receive_buffer(bus)
     return bus
 

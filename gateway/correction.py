@@ -78,9 +78,9 @@ class Measurement:
                 valid=bool(msg.get("valid", True)),
             )
         except KeyError as exc:
-            raise ValueError(f"vision pose message: missing key {exc.args[0]!r}") from None
+            raise ValueError(f"vision pose message: missing key {exc.args[0]!r}") from exc
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"vision pose message: {exc}") from None
+            raise ValueError(f"vision pose message: {exc}") from exc
 
     def axis(self) -> np.ndarray:
         """Engine axis d_m = RotZ(yaw) RotY(pitch) e_x in B (independent of roll)."""

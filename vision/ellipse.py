@@ -21,11 +21,13 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from gateway.errors import CellgateError
+
 from .camera import Camera, PlanePose, plane_from_centre_normal
 from .target import RingTarget
 
 
-class TargetNotFound(ValueError):
+class TargetNotFound(CellgateError, ValueError):
     """No usable target in the image; the message says why (one line)."""
 
 

@@ -11,6 +11,8 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, ValidationError
 
+from gateway.errors import CellgateError
+
 from .cell import CellConfig
 from .data import data_dir
 
@@ -18,7 +20,7 @@ PROJECT_CONFIG_DIR = data_dir()
 DEFAULT_CONFIG = PROJECT_CONFIG_DIR / "cell.yaml"
 
 
-class ConfigError(ValueError):
+class ConfigError(CellgateError, ValueError):
     """A config file that cannot be used; the message is one line naming the file and key."""
 
 
@@ -32,14 +34,14 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     try:
         text = file.read_text(encoding="utf-8")
     except OSError as exc:
-        raise ConfigError(f"{file}: cannot read config: {exc.strerror or exc}") from None
+        raise ConfigError(f"{file}: cannot read config: {exc.strerror or exc}") from exc
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f":{mark.line + 1}:{mark.column + 1}" if mark is not None else ""
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        raise ConfigError(f"{file}{where}: YAML syntax error: {problem}") from None
+        raise ConfigError(f"{file}{where}: YAML syntax error: {problem}") from exc
     if not isinstance(data, dict):
         raise ConfigError(f"{file}: the config must be a YAML mapping of sections, got {type(data).__name__}")
     if overrides:
@@ -52,7 +54,7 @@ def config_from_dict(data: dict[str, Any], source: Path | str = "<config>") -> C
     try:
         cfg = CellConfig.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(f"{source}: {describe_validation_error(exc, CellConfig)}") from None
+        raise ConfigError(f"{source}: {describe_validation_error(exc, CellConfig)}") from exc
     cfg._base_dir = Path(source).resolve().parent if source != "<config>" else Path.cwd()
     return cfg
 

@@ -8,11 +8,12 @@ import threading
 import time
 
 from gateway.config import CellConfig
+from gateway.errors import CellgateError
 from gateway.messaging import KeySpace, MessageError, decode, open_session
 from gateway.messaging.gateway import CommandReply, GatewayStatus
 
 
-class DaemonError(ValueError):
+class DaemonError(CellgateError, ValueError):
     """The daemon refused a command, or did not answer."""
 
 
@@ -44,7 +45,7 @@ class DaemonClient:
             try:
                 answer = decode(CommandReply, sample.payload.to_bytes())
             except MessageError as exc:
-                raise DaemonError(f"{verb}: unreadable reply from the daemon: {exc}") from None
+                raise DaemonError(f"{verb}: unreadable reply from the daemon: {exc}") from exc
             if not answer.ok:
                 raise DaemonError(f"{verb}: {answer.error}")
             return answer.result or {}

@@ -275,12 +275,12 @@ class Gateway:
 
         try:
             self._wait(lambda: not stale(), timeout, "position feedback")
-        except TimeoutError:
+        except TimeoutError as exc:
             if late := stale():  # else it arrived just at the deadline
                 names = ", ".join(lk.label for lk in late)
                 raise MasterError(
                     f"reset: no position feedback from {names} within {timeout:g} s; the fault stays"
-                ) from None
+                ) from exc
 
     # -- status ------------------------------------------------------------------------------
     def status(self) -> dict:

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from gateway.errors import CellgateError
 
-class KinematicsError(ValueError):
+
+class KinematicsError(CellgateError, ValueError):
     """A pose or axis vector that the platform cannot take."""
 
     def __init__(self, message: str, axis: str | None = None, index: int | None = None):

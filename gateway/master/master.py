@@ -35,6 +35,7 @@ from canopen.profiles.p402 import BaseNode402, State402
 
 from gateway.canbus import open_bus
 from gateway.config import AXIS_NAMES, CellConfig
+from gateway.errors import CellgateError
 
 from .layout import CONTROLWORD, LAYOUTS, PdoLayout
 
@@ -47,7 +48,7 @@ STATUSWORD_FAULT = 0x0008
 _INT32 = struct.Struct("<i")
 
 
-class MasterError(RuntimeError):
+class MasterError(CellgateError, RuntimeError):
     """A CANopen service that failed; the message names the node, the axis and what was expected."""
 
 
@@ -188,7 +189,7 @@ class Master:
             try:
                 self._configure_node(link)
             except (canopen.SdoError, MasterError) as exc:
-                raise MasterError(f"configure {link.label}: {exc}") from None
+                raise MasterError(f"configure {link.label}: {exc}") from exc
 
     def start(self, links: list[AxisLink] | None = None) -> None:
         """NMT start; wait until each node's heartbeat reports OPERATIONAL."""
@@ -245,8 +246,8 @@ class Master:
                 time.sleep(3 * self.cfg.cycle_s)
             try:
                 link.node.controlword = State402.TRANSITIONTABLE[(state, nxt)]
-            except KeyError:
-                raise MasterError(f"{link.label}: no CiA 402 transition from {state} toward {goal}") from None
+            except KeyError as exc:
+                raise MasterError(f"{link.label}: no CiA 402 transition from {state} toward {goal}") from exc
             deadline = time.monotonic() + timeout
             while link.state != nxt:
                 if time.monotonic() > deadline:

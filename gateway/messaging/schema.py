@@ -14,9 +14,10 @@ from typing import Annotated, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from gateway.config.loader import describe_validation_error
+from gateway.errors import CellgateError
 
 
-class MessageError(ValueError):
+class MessageError(CellgateError, ValueError):
     """A Zenoh payload that is not a valid message of the expected type."""
 
 
@@ -44,13 +45,13 @@ def decode(model: type[M], payload: bytes | bytearray | memoryview | str, name: 
     try:
         data = json.loads(bytes(payload) if not isinstance(payload, str) else payload)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise MessageError(f"{name}: payload is not JSON: {exc}") from None
+        raise MessageError(f"{name}: payload is not JSON: {exc}") from exc
     if not isinstance(data, dict):
         raise MessageError(f"{name}: payload must be a JSON object, got {type(data).__name__}")
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        raise MessageError(f"{name}: {describe_validation_error(exc, model)}") from None
+        raise MessageError(f"{name}: {describe_validation_error(exc, model)}") from exc
 
 
 def encode(message: Message) -> bytes:

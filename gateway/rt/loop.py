@@ -38,6 +38,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from gateway.config import AXIS_NAMES, CellConfig
+from gateway.errors import CellgateError
 from gateway.kinematics import PosePlatform
 from gateway.master import Master
 from gateway.record import STATES, RunRecord
@@ -55,7 +56,7 @@ _SETTLE_S = 5.0
 _STATUS_WINDOW = 2048
 
 
-class CommandError(ValueError):
+class CommandError(CellgateError, ValueError):
     """A command that does not apply in the current state; nothing was changed."""
 
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from gateway.errors import CellgateError
 
-class TrajectoryError(ValueError):
+
+class TrajectoryError(CellgateError, ValueError):
     """A path or a set of limits that cannot be planned."""
 
 

@@ -36,9 +36,9 @@ def read_path(source: str | Path) -> np.ndarray:
     try:
         text = file.read_text(encoding="utf-8")
     except OSError as exc:
-        raise PathError(f"{file}: cannot read path file: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise PathError(f"{file}: not a UTF-8 text file") from None
+        raise PathError(f"{file}: cannot read path file: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise PathError(f"{file}: not a UTF-8 text file") from exc
     return parse_path(text, str(file))
 
 
@@ -71,10 +71,10 @@ def parse_path(text: str, name: str = "<path>") -> np.ndarray:
         for j, col in enumerate(order):
             try:
                 values[k, j] = float(cells[col])
-            except ValueError:
+            except ValueError as exc:
                 raise PathError(
                     f"{name}:{n}: {PATH_COLUMNS[j]} is not a number: {cells[col].strip()!r}"
-                ) from None
+                ) from exc
     lines = [n for n, _ in rows[1:]]
     return check_path(values, name, lines)
 

@@ -94,7 +94,7 @@ def reachable_path(
             raise
         i = int(np.searchsorted(path_B[:, 0], xs[exc.index])) - 1
         what = str(exc).rsplit(" (point", 1)[0]
-        raise KinematicsError(f"between path points {i} and {i + 1}: {what}", axis=exc.axis) from None
+        raise KinematicsError(f"between path points {i} and {i + 1}: {what}", axis=exc.axis) from exc
 
 
 def dense_path(path_B: np.ndarray, A_T_B: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

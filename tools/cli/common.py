@@ -10,9 +10,10 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from gateway.config import DEFAULT_CONFIG, CellConfig, load_config
+from gateway.errors import CellgateError
 
 
-class CliError(Exception):
+class CliError(CellgateError):
     """A user-facing error: printed as one line, exit status 2."""
 
 

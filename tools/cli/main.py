@@ -7,10 +7,9 @@ import importlib
 import pkgutil
 import sys
 
-from gateway.config import ConfigError
+from gateway.errors import CellgateError
 
 from . import commands
-from .common import CliError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,8 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (CliError, ConfigError, ValueError, OSError) as exc:
-        # KinematicsError and the other domain errors are ValueErrors: one line, exit 2.
+    except (CellgateError, ValueError, OSError) as exc:
+        # every cellgate error, and the bad values and files the libraries below refuse: one line, exit 2
         print(f"cellgate {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

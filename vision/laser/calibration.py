@@ -25,6 +25,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from gateway.config.laser import CalibrationLimitsConfig
+from gateway.errors import CellgateError
 
 from .planes import PlaneData
 from .sensors import SensorArray
@@ -32,7 +33,7 @@ from .sensors import SensorArray
 METHODS = ("lsq", "paper6")
 
 
-class CalibrationRefused(ValueError):
+class CalibrationRefused(CellgateError, ValueError):
     """The data cannot determine the sensors; the message says why (one line)."""
 
 
@@ -289,11 +290,9 @@ def load_calibration(path: str | Path) -> SensorArray:
     try:
         obj = json.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(
-            f"{path}: cannot read calibration: {getattr(exc, 'strerror', None) or exc}"
-        ) from None
+        raise ValueError(f"{path}: cannot read calibration: {getattr(exc, 'strerror', None) or exc}") from exc
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: calibration is not JSON: {exc}") from None
+        raise ValueError(f"{path}: calibration is not JSON: {exc}") from exc
     return calibration_from_json(obj, source=str(path))
 
 

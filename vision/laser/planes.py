@@ -81,8 +81,8 @@ def parse_planes_csv(text: str, source: str = "planes CSV") -> PlaneData:
         for j, col in zip(index, COLUMNS):
             try:
                 v = float(row[j])
-            except ValueError:
-                raise ValueError(f"{source}: row {k + 2}, column {col}: not a number: {row[j]!r}") from None
+            except ValueError as exc:
+                raise ValueError(f"{source}: row {k + 2}, column {col}: not a number: {row[j]!r}") from exc
             if not math.isfinite(v):
                 raise ValueError(f"{source}: row {k + 2}, column {col}: must be finite, got {row[j]!r}")
             values[k, COLUMNS.index(col)] = v
@@ -91,7 +91,7 @@ def parse_planes_csv(text: str, source: str = "planes CSV") -> PlaneData:
     try:
         normals, d = unit_planes(values[:, :3], values[:, 3])
     except ValueError as exc:
-        raise ValueError(f"{source}: {exc}") from None
+        raise ValueError(f"{source}: {exc}") from exc
     return PlaneData(normals, d, values[:, 4:])
 
 
@@ -99,7 +99,7 @@ def read_planes_csv(path: str | Path) -> PlaneData:
     try:
         text = Path(path).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read: {getattr(exc, 'strerror', None) or exc}") from None
+        raise ValueError(f"{path}: cannot read: {getattr(exc, 'strerror', None) or exc}") from exc
     return parse_planes_csv(text, source=str(path))
 
 
