@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from enum import Enum
 
+from gateway.cia import CW_FAULT_RESET
+
 
 class State(Enum):
     """CiA 402 states with the statusword bits 0-6 each shows (bit 4 voltage enabled, bit 5 quick stop)."""
@@ -27,16 +29,6 @@ class State(Enum):
         """The state's name as CiA 402 (and canopen's BaseNode402) spells it."""
         return self.name.replace("_", " ")
 
-
-# Statusword bits beyond the state bits.
-SW_REMOTE = 1 << 9
-SW_TARGET_REACHED = 1 << 10
-SW_INTERNAL_LIMIT = 1 << 11
-SW_OMS12 = 1 << 12  # CSP: target position followed; PP: set-point acknowledge
-SW_OMS13 = 1 << 13  # CSP/PP: following error
-
-CW_FAULT_RESET = 1 << 7
-CW_HALT = 1 << 8
 
 _S = State
 # (state, command) -> next state, with the CiA 402 transition numbers.

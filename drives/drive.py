@@ -20,10 +20,23 @@ from pathlib import Path
 import canopen
 from canopen.sdo import SdoAbortedError
 
+from gateway.cia import (
+    CW_HALT,
+    MODE_CSP,
+    MODE_PP,
+    NMT_ENTER_PRE_OPERATIONAL,
+    NMT_RESET_COMMUNICATION,
+    NMT_RESET_NODE,
+    NMT_STOP,
+    SW_OMS12,
+    SW_OMS13,
+    SW_REMOTE,
+    SW_TARGET_REACHED,
+)
 from gateway.config import AxisConfig
 from gateway.config.simulation import DrivesConfig
 
-from .cia402 import CW_HALT, SW_OMS12, SW_OMS13, SW_REMOTE, SW_TARGET_REACHED, State, StateMachine
+from .cia402 import State, StateMachine
 from .motor import Motor, Profile
 
 # Error codes (0x603F and EMCY), CiA 301 / CiA 402.
@@ -45,10 +58,8 @@ ERROR_NAMES = {
 _REGISTER = {ERR_SYNC_LOSS: 0x11, ERR_HEARTBEAT: 0x11, ERR_PDO_LENGTH: 0x11}
 _MOTION_REGISTER = 0x21  # generic + device profile specific
 
-MODE_PP, MODE_CSP = 1, 8
 FOREVER = 0xFFFF  # 0x2000:3 value that drops every TPDO
 
-NMT_OPERATIONAL, NMT_STOPPED = 5, 4
 # A SYNC that reaches the drive more than this long after the bus received it has hundreds of newer
 # SYNCs queued behind it: the simulator process was starved of CPU (a real drive never is). It skips
 # the TPDOs of such SYNCs, so an overloaded simulator drops feedback, as a master would see from a
@@ -232,10 +243,13 @@ class SimDrive:
             self._master_cob, heartbeat_consumer_cob(self._p[(0x1016, 1)]), self._on_master_heartbeat
         )
         if self.silenced:
-            self.node.nmt._state = 127  # silently in pre-operational: no boot-up, no heartbeat
+            # silently in PRE-OPERATIONAL: canopen's NMT slave sends the boot-up message on entering
+            # INITIALISING and starts the heartbeat on leaving it; by way of STOPPED it does neither
+            self.node.nmt.send_command(NMT_STOP)
+            self.node.nmt.send_command(NMT_ENTER_PRE_OPERATIONAL)
             return
-        self.node.nmt.send_command(0x81)  # state INITIALISING: sends the boot-up message
-        self.node.nmt.send_command(0x80)  # to PRE-OPERATIONAL: starts the heartbeat (0x1017)
+        self.node.nmt.send_command(NMT_RESET_NODE)  # state INITIALISING: sends the boot-up message
+        self.node.nmt.send_command(NMT_ENTER_PRE_OPERATIONAL)  # starts the heartbeat (0x1017)
 
     def _defaults(self, communication_only: bool = False) -> None:
         """Store the config-derived values (they differ per axis from the EDS defaults)."""
@@ -284,13 +298,13 @@ class SimDrive:
         cmd, node_id = data[0], data[1]
         if node_id not in (0, self.node.id):
             return
-        if cmd == 0x81:
+        if cmd == NMT_RESET_NODE:
             self.boot()
-        elif cmd == 0x82:
+        elif cmd == NMT_RESET_COMMUNICATION:
             self._reset_communication()
 
     def _on_sdo(self, can_id: int, data: bytes, timestamp: float) -> None:
-        if self.node.nmt._state != NMT_STOPPED:  # CiA 301: no SDO in STOPPED
+        if self.node.nmt.state != "STOPPED":  # CiA 301: no SDO in STOPPED
             with self.lock:
                 self.node.sdo.on_request(can_id, data, timestamp)
 
@@ -414,7 +428,7 @@ class SimDrive:
 
     def _on_rpdo(self, pdo: canopen.pdo.PdoMap) -> None:
         """A received RPDO: synchronous ones wait for the next SYNC, event-driven ones act now."""
-        if self.node.nmt._state != NMT_OPERATIONAL:
+        if self.node.nmt.state != "OPERATIONAL":
             return
         if pdo.trans_type <= 240:
             self._pending.add(pdo.cob_id)
@@ -445,7 +459,7 @@ class SimDrive:
                     if pdo.cob_id in self._pending:
                         self._apply(pdo)
                 self._pending.clear()
-            if self.node.nmt._state == NMT_OPERATIONAL and not self.silenced:
+            if self.node.nmt.state == "OPERATIONAL" and not self.silenced:
                 self._send_tpdos(send=not stale)
             # CSP interpolation runs on the SYNC clock: every SYNC is one communication cycle period.
             self._advance(self.sync_period, now)
@@ -477,7 +491,7 @@ class SimDrive:
 
     def _send_events(self) -> None:
         """Event-driven TPDOs (254/255) go out when their content changes (and on entering OPERATIONAL)."""
-        live = self.node.nmt._state == NMT_OPERATIONAL and not self.silenced
+        live = self.node.nmt.state == "OPERATIONAL" and not self.silenced
         for plan in self._event_tpdos:
             if not live:
                 plan.last = b""
@@ -660,7 +674,7 @@ class SimDrive:
         self._emcy(0x0000, 0)  # CiA 301: EMCY "error reset / no error"
 
     def _emcy(self, code: int, register: int) -> None:
-        if self.node.nmt._state != NMT_STOPPED and not self.silenced:
+        if self.node.nmt.state != "STOPPED" and not self.silenced:
             self.node.emcy.send(code, register)
 
     # ----- fault injection (0x2000) -----------------------------------------------------------------

@@ -22,9 +22,9 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+from gateway.cia import NMT_OPERATIONAL, NMT_STATES, SW_FAULT
 from gateway.config import AXIS_NAMES, CellConfig
-from gateway.master import NMT_STATES, AxisLink
-from gateway.master.master import NMT_OPERATIONAL, STATUSWORD_FAULT
+from gateway.master import AxisLink
 
 FAULT_KINDS = ("heartbeat", "emcy", "drive_fault", "following_error", "feedback", "overrun", "limit")
 
@@ -80,7 +80,7 @@ class Supervisor:
                 emcy = link.emergencies.popleft()
                 return Fault("emcy", link.axis, f"{link.label}: {emcy}")
         for i, link in enumerate(links):
-            if enabled[i] and link.statusword & STATUSWORD_FAULT:
+            if enabled[i] and link.statusword & SW_FAULT:
                 return Fault(
                     "drive_fault",
                     link.axis,

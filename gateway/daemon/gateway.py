@@ -27,10 +27,10 @@ import can
 import numpy as np
 
 from gateway.busload import check_bus_load
+from gateway.cia import NMT_OPERATIONAL
 from gateway.config import CellConfig
 from gateway.kinematics import PosePlatform
 from gateway.master import Master, MasterError
-from gateway.master.master import NMT_OPERATIONAL
 from gateway.record import RunRecord
 from gateway.rt.clock import Clock
 from gateway.rt.loop import CommandError, Job, RtLoop

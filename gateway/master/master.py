@@ -34,6 +34,14 @@ import canopen
 from canopen.profiles.p402 import BaseNode402, State402
 
 from gateway.canbus import open_bus
+from gateway.cia import (
+    MODE_CSP,
+    NMT_ENTER_PRE_OPERATIONAL,
+    NMT_OPERATIONAL,
+    NMT_RESET_COMMUNICATION,
+    NMT_START,
+    NMT_STATES,
+)
 from gateway.config import AXIS_NAMES, CellConfig
 from gateway.errors import CellgateError
 
@@ -41,10 +49,6 @@ from .layout import CONTROLWORD, LAYOUTS, PdoLayout
 
 log = logging.getLogger(__name__)
 
-NMT_STATES = {0: "BOOT-UP", 4: "STOPPED", 5: "OPERATIONAL", 127: "PRE-OPERATIONAL"}
-NMT_OPERATIONAL = 5
-_NMT_RESET_COMMUNICATION = 0x82
-STATUSWORD_FAULT = 0x0008
 _INT32 = struct.Struct("<i")
 
 
@@ -171,7 +175,7 @@ class Master:
         links = links if links is not None else self.links
         start = time.monotonic_ns()
         for link in links:
-            self.network.send_message(0, [_NMT_RESET_COMMUNICATION, link.node_id])
+            self.network.send_message(0, [NMT_RESET_COMMUNICATION, link.node_id])
         timeout = self.cfg.gateway.boot_timeout_s
         deadline = start + int(timeout * 1e9)
         while True:
@@ -195,7 +199,7 @@ class Master:
         """NMT start; wait until each node's heartbeat reports OPERATIONAL."""
         links = links if links is not None else self.links
         for link in links:
-            link.node.nmt.send_command(0x01)
+            link.node.nmt.send_command(NMT_START)
         deadline = time.monotonic() + self.cfg.gateway.boot_timeout_s
         while any(link.nmt_state != NMT_OPERATIONAL for link in links):
             if time.monotonic() > deadline:
@@ -390,9 +394,9 @@ class Master:
     # -- configuration ------------------------------------------------------------------------
     def _configure_node(self, link: AxisLink) -> None:
         node, axis_cfg, g = link.node, self.cfg.axes[link.axis], self.cfg.gateway
-        node.nmt.send_command(0x80)  # enter PRE-OPERATIONAL
+        node.nmt.send_command(NMT_ENTER_PRE_OPERATIONAL)
         sdo = node.sdo
-        sdo[0x6060].raw = 8  # cyclic synchronous position
+        sdo[0x6060].raw = MODE_CSP
         if 0x1006 in node.object_dictionary:  # communication cycle period: the SYNC period, us
             sdo[0x1006].raw = round(self.cfg.cycle_ms * 1000)
         sdo[0x1017].raw = round(g.heartbeat_ms)
