@@ -21,7 +21,7 @@ from .zenoh import ZenohConfig
 
 
 class CellConfig(Section):
-    """Root of the config file. See README "Configuration" for every key.
+    """Root of the config file; docs/config.md lists every key (tools/gen_config_doc.py).
 
     cell_id: cell identifier, the `<id>` of the Zenoh key space `cell/<id>/...`.
     cycle_ms: real-time cycle (SYNC period), ms.

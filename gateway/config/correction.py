@@ -21,6 +21,7 @@ class CorrectionConfig(Section):
     agree_mm, agree_deg: a measurement is applied only if the nacelle pose it implies agrees
       within these (at the current target) with those of the agree_count - 1 measurements before
       it, mm and deg; agree_count = 1 applies every measurement on its own.
+    agree_count: how many successive measurements must agree before the newest is applied.
     """
 
     threshold_mm: PositiveFloat = 0.2
