@@ -65,7 +65,7 @@ trajectory:
     position_mm: [1600.0, 20.0, 1050.0]
     beta_deg: 0.0
 
-correction:                   # online correction from vision (BRIEF section 4)
+correction:                   # online correction from vision (docs/trajectory.md)
   threshold_mm: 0.2           # no correction below both thresholds
   threshold_deg: 0.02
   max_step_mm: 5.0            # authority per measurement

@@ -1,7 +1,7 @@
 """The CAN bus budget of one cycle: frame bit counts from the PDO layout and the bit rate.
 
 A classic CAN frame with an 11-bit identifier and n data bytes takes 47 + 8n bits before bit
-stuffing and up to 47 + 8n + floor((34 + 8n - 1) / 4) bits with worst-case stuffing (BRIEF section 7).
+stuffing and up to 47 + 8n + floor((34 + 8n - 1) / 4) bits with worst-case stuffing (docs/rt-loop.md).
 One cycle carries one SYNC (0 bytes) and, per axis, the PDOs due in that cycle. The gateway refuses
 a configuration whose worst-case share of the cycle exceeds `gateway.max_bus_load`.
 """

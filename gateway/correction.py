@@ -1,4 +1,4 @@
-"""Online correction (BRIEF section 4, paper 000 eq. 13): from a vision pose to a bounded transform nT.
+"""Online correction (docs/trajectory.md, paper 000 eq. 13): from a vision pose to a bounded transform nT.
 
 Pure math: no Zenoh, no CAN, no clock. The daemon hands in a measurement, the running plan, the
 time at which that plan's sample 0 was commanded, and the current time; it gets back a Decision

@@ -2,9 +2,9 @@
 
 They publish over Zenoh and know nothing of CAN.
 
-Camera pose (BRIEF section 5, paper 000 section 3.2):
+Camera pose (docs/vision.md, paper 000 section 3.2):
   camera      pinhole model, distortion, frame-B conventions (camera on the nacelle axis)
-  target      the concentric-ring target from config (colour rule of BRIEF section 9)
+  target      the concentric-ring target from config (colour rule: docs/config.md, target)
   render      the simulated camera (anti-aliased ray casting, noise, blur, light, occlusion, clutter)
   ellipse     stage 1: ring-edge ellipses, eccentricity-corrected conic pose
   lowrank     stage 2: TILT on the polar unfolding (inexact ALM); stage 3: tracking by matching

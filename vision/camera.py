@@ -1,4 +1,4 @@
-"""Pinhole camera on the nacelle axis, and the pose conventions of the brief (section 5).
+"""Pinhole camera on the nacelle axis, and the pose conventions of docs/vision.md.
 
 Frame B is the nacelle frame (X_B on the nacelle axis). The camera sits at x = distance_mm on X_B
 looking along -X_B, with OpenCV camera axes x_cam = +Y_B, y_cam = -Z_B, z_cam = -X_B. The target's
@@ -149,7 +149,7 @@ def plane_to_pose_B(plane: PlanePose, cam: Camera) -> tuple[np.ndarray, float, f
 
 
 def rotation_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """R = RotZ(yaw) RotY(pitch) RotX(roll), degrees (the brief's convention)."""
+    """R = RotZ(yaw) RotY(pitch) RotX(roll), degrees (docs/vision.md)."""
     return Rotation.from_euler("xyz", [roll, pitch, yaw], degrees=True).as_matrix()
 
 

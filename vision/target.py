@@ -1,4 +1,4 @@
-"""The concentric-ring target (BRIEF section 9): colour as a function of radius on its plate.
+"""The concentric-ring target (docs/config.md, target): colour as a function of radius on its plate.
 
 The band r(k-1)..r(k) (r0 = 0) is black for odd k and white for even k, so the centre disc and the
 outermost ring are black; the white plate reaches 1.2 * r_last; beyond it is scene, not target.

@@ -12,7 +12,7 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 
 
 class CameraConfig(Section):
-    """Pinhole camera on the nacelle axis (BRIEF section 5).
+    """Pinhole camera on the nacelle axis (docs/vision.md).
 
     fx, fy: focal lengths, px. cx, cy: principal point, px. width, height: image size, px.
     distance_mm: camera position on the nacelle axis, x in frame B, mm (it looks along -X_B).

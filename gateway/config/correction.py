@@ -1,4 +1,4 @@
-"""`correction:` section: how vision measurements correct the running trajectory (BRIEF section 4)."""
+"""`correction:` section: how vision measurements correct the running trajectory (docs/trajectory.md)."""
 
 from __future__ import annotations
 

@@ -8,7 +8,7 @@ from .base import PositiveFloat, Section, Vec3
 
 
 class KinematicsConfig(Section):
-    """Geometry of the 5-axis pose platform (BRIEF section 2, paper 000 section 1).
+    """Geometry of the 5-axis pose platform (docs/conventions.md, paper 000 section 1).
 
     L_mm: short link length L (the long link is 2L), mm.
     B0_mm: horizontal distance from a slider's home to its short link's fixed pivot, mm.

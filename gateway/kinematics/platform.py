@@ -1,4 +1,4 @@
-"""Forward and inverse kinematics of the 5-axis pose platform (BRIEF section 2).
+"""Forward and inverse kinematics of the 5-axis pose platform (docs/conventions.md).
 
     T_A(target) = Trans(qX, qY, z) * RotY(theta) * RotZ(psi) * Trans(t)
 

@@ -1,4 +1,4 @@
-"""The cell's Zenoh key space (BRIEF section 8): `cell/<id>/...`."""
+"""The cell's Zenoh key space (docs/zenoh.md): `cell/<id>/...`."""
 
 from __future__ import annotations
 

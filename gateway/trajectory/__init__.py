@@ -1,4 +1,4 @@
-"""Offline trajectory (BRIEF section 3): the standard path to per-cycle axis targets within every limit.
+"""Offline trajectory (docs/trajectory.md): the standard path to per-cycle axis targets within every limit.
 
 - plan_path(cfg, path_B=None, progress=None) -> Plan: the standard path, time-parameterized.
 - replan(plan, index, correction) -> Plan: the rest of a plan with a rigid correction (eq. 13).

@@ -13,7 +13,8 @@ cylindrical (convex toward the tool), tilt uniform in 0-10 deg at a random azimu
 stand-off +-2 mm, sensor noise 0.1, 0.5, 1, 2 um; the error of each method's normal against the
 true normal at the drilling point: RMS, p99 and max (deg). `radius` knows the panel's radius (and
 the cylinder's axis) from CAD; `radius_cad_5pct_3deg` is the same with CAD 5% off in radius and
-3 deg off in the cylinder's axis. targets: the brief's figures and whether each is met.
+3 deg off in the cylinder's axis. targets: the project's targets (docs/conventions.md) and
+whether each is met.
 calibration_30_linearity_0.02pct_fso: the 30-pose calibration again with the sensors' linearity
 error (+-0.02% FSO, uncorrected) added to the readings.
 """

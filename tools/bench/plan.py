@@ -3,7 +3,7 @@
     python tools/bench/plan.py [--config CFG] [--repeats R]
 
 plan_s: wall time of plan_path on the standard path at the configured cycle (median of R runs).
-replan_ms: wall time of replan from 10%, 50% and 90% of the way, with the correction the brief's
+replan_ms: wall time of replan from 10%, 50% and 90% of the way, with the correction the closed-loop case's
   closed-loop figure implies (0.3 deg yaw, 0.2 deg pitch about the current target, 3 mm), median and
   max of R runs each; blend_s is how long that correction takes to blend in within the limits.
 duration_s and its ratio to the lower bound (gateway.trajectory.duration_lower_bound: the larger of

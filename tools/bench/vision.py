@@ -8,9 +8,10 @@ lateral offset up to 30 mm, tilt 0-5 deg (random direction), noise sigma 1-3 gre
 conic pose) and the low-rank refinement are scored side by side: centre error (lateral = in the
 target plane's Y-Z of frame B, depth = along X_B) in mm and tilt error (angle between the
 measured and the true target axis) in degrees, RMS and worst.
-target: the brief's condition (distance <= 2 m, noise 2, blur 1) and whether 0.02 deg / 0.05 mm RMS
-are met. basin: the largest initial tilt error (deg) and centre offset (px) from which the
-refinement still converges (to within 0.1 deg and 0.05 mm) at 2 m. timing_ms: full solve and
+target: the target condition of docs/conventions.md (distance <= 2 m, noise 2, blur 1) and
+whether 0.02 deg / 0.05 mm RMS are met. basin: the largest initial tilt error (deg) and centre
+offset (px) from which the refinement still converges (to within 0.1 deg and 0.05 mm) at 2 m.
+timing_ms: full solve and
 tracking per frame: wall-clock median and p90, and the process CPU time (median), which is less
 disturbed by other load on a shared machine (the 1-minute load average is printed too);
 single-threaded BLAS (OPENBLAS/OMP threads = 1).
@@ -95,7 +96,7 @@ def main() -> None:
             for _ in range(args.repeats):
                 frames.append((d, OFFSETS[i % 3], tilt, NOISES[(i // 3) % 3], BLURS[(i // 9) % 3], "grid"))
                 i += 1
-    # The brief's target condition: 2 m or nearer, noise 2, blur 1.
+    # The target condition (docs/conventions.md): 2 m or nearer, noise 2, blur 1.
     for d in (500.0, 1000.0, 1500.0, 2000.0):
         for tilt in TILTS:
             for j in range(2):

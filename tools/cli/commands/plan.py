@@ -16,7 +16,7 @@ from gateway.trajectory import Plan, duration_lower_bound, peak_ratios, plan_pat
 from ..common import add_config, add_json, config_of, emit, table
 
 CSV_COLUMNS = ("t_s", *POSE_FIELDS, *AXIS_NAMES, *(f"{n}_counts" for n in AXIS_NAMES), "progress")
-"""The brief's columns (section 9), then `progress` (share of the path done, 0..1)."""
+"""The contract's columns (docs/cli.md), then `progress` (share of the path done, 0..1)."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -23,7 +23,7 @@ from gateway.trajectory.path import homogeneous, nacelle_transform, path_transfo
 class CalibrationError:
     """E = [RotZ(yaw) RotY(pitch), offset]: the true nacelle frame in the calibrated one.
 
-    The defaults are the brief's closed-loop case: 0.3 deg yaw, 0.2 deg pitch, 3 mm offset.
+    The defaults are the closed-loop case of docs/conventions.md: 0.3 deg yaw, 0.2 deg pitch, 3 mm offset.
     """
 
     yaw_deg: float = 0.3
