@@ -11,10 +11,9 @@ measured and the true target axis) in degrees, RMS and worst.
 target: the target condition of docs/conventions.md (distance <= 2 m, noise 2, blur 1) and
 whether 0.02 deg / 0.05 mm RMS are met. basin: the largest initial tilt error (deg) and centre
 offset (px) from which the refinement still converges (to within 0.1 deg and 0.05 mm) at 2 m.
-timing_ms: full solve and
-tracking per frame: wall-clock median and p90, and the process CPU time (median), which is less
-disturbed by other load on a shared machine (the 1-minute load average is printed too);
-single-threaded BLAS (OPENBLAS/OMP threads = 1).
+timing_ms: full solve and tracking per frame: wall-clock median and p90, and the process CPU time
+(median), which is less disturbed by other load on a shared machine (the 1-minute load average is
+printed too); single-threaded BLAS (OPENBLAS/OMP threads = 1).
 """
 
 from __future__ import annotations
