@@ -2,8 +2,8 @@
 # Every process authenticates (user/password, transport/auth/usrpwd); the hub (the daemon)
 # checks the users in zenoh-users.txt and its access control (zenoh-secure.json5) allows the
 # gateway commands (cell/<id>/gateway/cmd/**) only to the `operator` user. Processes of other
-# roles use their own copy of zenoh-secure.json5 with their user (see README "Security").
-# Units: lengths in mm, angles in degrees, rates per second. See README "Configuration".
+# roles use their own copy of zenoh-secure.json5 with their user (docs/zenoh.md, docs/security.md).
+# Units: lengths in mm, angles in degrees, rates per second. See docs/config.md.
 cell_id: "1"
 cycle_ms: 2.0                 # real-time cycle = SYNC period, ms
 

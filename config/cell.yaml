@@ -1,5 +1,5 @@
 # cellgate default cell: the embedded default used by `cellgate demo` and the tests.
-# Units: lengths in mm, angles in degrees, rates per second. See README "Configuration".
+# Units: lengths in mm, angles in degrees, rates per second. See docs/config.md.
 cell_id: "1"
 cycle_ms: 2.0                 # real-time cycle = SYNC period, ms
 

@@ -130,7 +130,7 @@ class DriveSet:
         return [drive.snapshot() for drive in self]
 
     def control(self, line: str) -> str:
-        """One runtime-control command (README "cellgate drives"); returns the one-line reply.
+        """One runtime-control command (docs/canopen.md, "cellgate drives"); returns the one-line reply.
 
         silence NODE on|off · delay NODE MS · drop NODE N|all|off · fault NODE CODE · status [NODE]
         NODE is a node id or an axis name. Each command is also reachable over SDO on 0x2000.

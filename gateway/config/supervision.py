@@ -19,7 +19,8 @@ class GatewayConfig(Section):
     heartbeat_timeout_ms: consumer timeout for each drive's heartbeat (gateway side), ms.
     node_id: the gateway's own node id: it produces a heartbeat that the drives consume (0x1016).
     max_bus_load: refuse a configuration whose worst-case bus load exceeds this share (0..1).
-    pdo_layout: "standard" (controlword + target / statusword + position) or "lean" (see README).
+    pdo_layout: "standard" (controlword + target / statusword + position) or "lean"
+      (docs/rt-loop.md, bus budget).
     sync_source: "auto" (kernel-timed on socketcan, else produced by the loop), "kernel" (socketcan's
       broadcast manager sends SYNC every cycle, the loop follows it) or "loop" (the loop sends SYNC
       at its absolute deadlines).

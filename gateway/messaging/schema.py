@@ -1,7 +1,7 @@
 """Message schemas: every payload is a JSON object with `stamp` and `seq`, validated on receipt.
 
 Each message type is a pydantic model derived from `Message`, defined beside the service that
-publishes it (see the `gateway.messaging.*` modules) and listed in README "Zenoh messages".
+publishes it (see the `gateway.messaging.*` modules) and listed in docs/zenoh.md.
 A payload that fails validation raises MessageError (one line naming the field); receivers count
 and log it and never act on it.
 """
