@@ -71,7 +71,7 @@ trajectory:
     position_mm: [1600.0, 20.0, 1050.0]
     beta_deg: 0.0
 
-correction:                   # online correction from vision (BRIEF section 4)
+correction:                   # online correction from vision (docs/closed-loop.md)
   threshold_mm: 0.05          # a correction goes out when the estimate moves the path's end this far
   threshold_deg: 0.005
   max_step_mm: 5.0            # authority per measurement

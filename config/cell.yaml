@@ -1,5 +1,5 @@
 # cellgate default cell: the embedded default used by `cellgate demo` and the tests.
-# Units: lengths in mm, angles in degrees, rates per second. See README "Configuration".
+# Units: lengths in mm, angles in degrees, rates per second. See docs/config.md.
 cell_id: "1"
 cycle_ms: 2.0                 # real-time cycle = SYNC period, ms
 
@@ -63,7 +63,7 @@ trajectory:
     position_mm: [1600.0, 20.0, 1050.0]
     beta_deg: 0.0
 
-correction:                   # online correction from vision (BRIEF section 4)
+correction:                   # online correction from vision (docs/closed-loop.md)
   threshold_mm: 0.05          # a correction goes out when the estimate moves the path's end this far
   threshold_deg: 0.005
   max_step_mm: 5.0            # authority per measurement

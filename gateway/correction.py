@@ -1,4 +1,4 @@
-"""Online correction (BRIEF section 4, paper 000 eq. 13): from vision poses to a bounded transform nT.
+"""Online correction (docs/closed-loop.md, paper 000 eq. 13): from vision poses to a bounded transform nT.
 
 Pure math: no Zenoh, no CAN, no clock. The daemon checks each measurement (`refusal`), turns it into
 an observation of the nacelle (`observation`, with the target pose the plan commanded at the
@@ -72,9 +72,9 @@ class Measurement:
                 sigma=sigma,
             )
         except KeyError as exc:
-            raise ValueError(f"vision pose message: missing key {exc.args[0]!r}") from None
+            raise ValueError(f"vision pose message: missing key {exc.args[0]!r}") from exc
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"vision pose message: {exc}") from None
+            raise ValueError(f"vision pose message: {exc}") from exc
 
     def axis(self) -> np.ndarray:
         """Engine axis d_m = RotZ(yaw) RotY(pitch) e_x in B (independent of roll)."""

@@ -3,7 +3,7 @@
 The nacelle does not move. The plan believes it at the calibrated A_T_B (eq. 8); it really is at
 A_T_B E, E being the calibration error, the same for every image of the job. E is five numbers,
 x = [dx, dy, dz (mm, in B), pitch, yaw (deg)], E = [RotZ(yaw) RotY(pitch), (dx, dy, dz)], as
-`drives.plant.CalibrationError`: roll about the engine axis can neither be measured from a
+`cellgate.demo.plant.CalibrationError`: roll about the engine axis can neither be measured from a
 rotationally symmetric target nor corrected by the platform.
 
 An observation is the target pose A_p the plan commanded at the image's stamp (frame A) and what

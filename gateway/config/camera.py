@@ -12,7 +12,7 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 
 
 class CameraConfig(Section):
-    """Pinhole camera on the nacelle axis (BRIEF section 5)."""
+    """Pinhole camera on the nacelle axis (docs/vision.md)."""
 
     fx: PositiveFloat = Field(description="Focal length along x, px.")
     fy: PositiveFloat = Field(description="Focal length along y, px.")

@@ -21,7 +21,7 @@ from .zenoh import ZenohConfig
 
 
 class CellConfig(Section):
-    """Root of the config file: one section per component."""
+    """Root of the config file: one section per component; docs/config.md lists every key."""
 
     cell_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]+$")] = Field(
         description="Cell identifier, the <id> of the Zenoh key space cell/<id>/..."

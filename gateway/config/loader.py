@@ -12,13 +12,16 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, ValidationError
 
-from .cell import CellConfig
+from gateway.errors import CellgateError
 
-PROJECT_CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
+from .cell import CellConfig
+from .data import data_dir
+
+PROJECT_CONFIG_DIR = data_dir()
 DEFAULT_CONFIG = PROJECT_CONFIG_DIR / "cell.yaml"
 
 
-class ConfigError(ValueError):
+class ConfigError(CellgateError, ValueError):
     """A config file that cannot be used; the message is one line naming the file and key."""
 
 
@@ -32,7 +35,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     try:
         text = file.read_text(encoding="utf-8")
     except OSError as exc:
-        raise ConfigError(f"{file}: cannot read config: {exc.strerror or exc}") from None
+        raise ConfigError(f"{file}: cannot read config: {exc.strerror or exc}") from exc
     try:
         data = yaml.load(text, Loader=StrictLoader)  # StrictLoader is a SafeLoader
     except yaml.YAMLError as exc:
@@ -40,7 +43,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
         where = f":{mark.line + 1}:{mark.column + 1}" if mark is not None else ""
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
         kind = "YAML error" if isinstance(exc, yaml.constructor.ConstructorError) else "YAML syntax error"
-        raise ConfigError(f"{file}{where}: {kind}: {problem}") from None
+        raise ConfigError(f"{file}{where}: {kind}: {problem}") from exc
     if not isinstance(data, dict):
         raise ConfigError(f"{file}: the config must be a YAML mapping of sections, got {type(data).__name__}")
     if overrides:
@@ -106,7 +109,7 @@ def config_from_dict(data: dict[str, Any], source: Path | str = "<config>") -> C
     try:
         cfg = CellConfig.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(f"{source}: {describe_validation_error(exc, CellConfig)}") from None
+        raise ConfigError(f"{source}: {describe_validation_error(exc, CellConfig)}") from exc
     cfg._base_dir = Path(source).resolve().parent if source != "<config>" else Path.cwd()
     return cfg
 

@@ -29,11 +29,11 @@ import can
 import numpy as np
 
 from gateway.busload import check_bus_load
+from gateway.cia import NMT_OPERATIONAL
 from gateway.config import CellConfig
 from gateway.daemon.corrections import Corrector
 from gateway.kinematics import PosePlatform
 from gateway.master import Master, MasterError
-from gateway.master.master import NMT_OPERATIONAL
 from gateway.record import RunRecord
 from gateway.rt.clock import Clock
 from gateway.rt.loop import CommandError, Job, RtLoop
@@ -320,12 +320,12 @@ class Gateway:
 
         try:
             self._wait(lambda: not stale(), timeout, "position feedback")
-        except TimeoutError:
+        except TimeoutError as exc:
             if late := stale():  # else it arrived just at the deadline
                 names = ", ".join(lk.label for lk in late)
                 raise MasterError(
                     f"reset: no position feedback from {names} within {timeout:g} s; the fault stays"
-                ) from None
+                ) from exc
 
     # -- status ------------------------------------------------------------------------------
     def status(self) -> dict:

@@ -35,20 +35,25 @@ from canopen.profiles.p402 import BaseNode402, State402
 from canopen.sdo.exceptions import SdoError
 
 from gateway.canbus import open_bus
+from gateway.cia import (
+    MODE_CSP,
+    NMT_ENTER_PRE_OPERATIONAL,
+    NMT_OPERATIONAL,
+    NMT_RESET_COMMUNICATION,
+    NMT_START,
+    NMT_STATES,
+)
 from gateway.config import AXIS_NAMES, CellConfig
+from gateway.errors import CellgateError
 
 from .layout import CONTROLWORD, LAYOUTS, PdoLayout
 
 log = logging.getLogger(__name__)
 
-NMT_STATES = {0: "BOOT-UP", 4: "STOPPED", 5: "OPERATIONAL", 127: "PRE-OPERATIONAL"}
-NMT_OPERATIONAL = 5
-_NMT_RESET_COMMUNICATION = 0x82
-STATUSWORD_FAULT = 0x0008
 _INT32 = struct.Struct("<i")
 
 
-class MasterError(RuntimeError):
+class MasterError(CellgateError, RuntimeError):
     """A CANopen service that failed; the message names the node, the axis and what was expected."""
 
 
@@ -173,7 +178,7 @@ class Master:
         links = links if links is not None else self.links
         start = time.monotonic_ns()
         for link in links:
-            self.network.send_message(0, [_NMT_RESET_COMMUNICATION, link.node_id])
+            self.network.send_message(0, [NMT_RESET_COMMUNICATION, link.node_id])
         timeout = self.cfg.gateway.boot_timeout_s
         deadline = start + int(timeout * 1e9)
         while True:
@@ -191,13 +196,13 @@ class Master:
             try:
                 self._configure_node(link)
             except (SdoError, MasterError) as exc:
-                raise MasterError(f"configure {link.label}: {exc}") from None
+                raise MasterError(f"configure {link.label}: {exc}") from exc
 
     def start(self, links: list[AxisLink] | None = None) -> None:
         """NMT start; wait until each node's heartbeat reports OPERATIONAL."""
         links = links if links is not None else self.links
         for link in links:
-            link.node.nmt.send_command(0x01)
+            link.node.nmt.send_command(NMT_START)
         deadline = time.monotonic() + self.cfg.gateway.boot_timeout_s
         while any(link.nmt_state != NMT_OPERATIONAL for link in links):
             if time.monotonic() > deadline:
@@ -248,8 +253,8 @@ class Master:
                 time.sleep(3 * self.cfg.cycle_s)
             try:
                 link.node.controlword = State402.TRANSITIONTABLE[(state, nxt)]
-            except KeyError:
-                raise MasterError(f"{link.label}: no CiA 402 transition from {state} toward {goal}") from None
+            except KeyError as exc:
+                raise MasterError(f"{link.label}: no CiA 402 transition from {state} toward {goal}") from exc
             deadline = time.monotonic() + timeout
             while link.state != nxt:
                 if time.monotonic() > deadline:
@@ -393,9 +398,9 @@ class Master:
     # -- configuration ------------------------------------------------------------------------
     def _configure_node(self, link: AxisLink) -> None:
         node, axis_cfg, g = link.node, self.cfg.axes[link.axis], self.cfg.gateway
-        node.nmt.send_command(0x80)  # enter PRE-OPERATIONAL
+        node.nmt.send_command(NMT_ENTER_PRE_OPERATIONAL)
         sdo = node.sdo
-        sdo[0x6060].raw = 8  # cyclic synchronous position
+        sdo[0x6060].raw = MODE_CSP
         if 0x1006 in node.object_dictionary:  # communication cycle period: the SYNC period, us
             sdo[0x1006].raw = round(self.cfg.cycle_ms * 1000)
         sdo[0x1017].raw = round(g.heartbeat_ms)

@@ -1,7 +1,7 @@
 """Message schemas: every payload is a JSON object with `stamp` and `seq`, validated on receipt.
 
 Each message type is a pydantic model derived from `Message`, defined beside the service that
-publishes it (see the `gateway.messaging.*` modules) and listed in README "Zenoh messages".
+publishes it (see the `gateway.messaging.*` modules) and listed in docs/zenoh.md.
 A payload that fails validation raises MessageError (one line naming the field); receivers count
 and log it and never act on it.
 """
@@ -14,9 +14,10 @@ from typing import Annotated, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from gateway.config.loader import describe_validation_error
+from gateway.errors import CellgateError
 
 
-class MessageError(ValueError):
+class MessageError(CellgateError, ValueError):
     """A Zenoh payload that is not a valid message of the expected type."""
 
 
@@ -44,13 +45,13 @@ def decode(model: type[M], payload: bytes | bytearray | memoryview | str, name: 
     try:
         data = json.loads(bytes(payload) if not isinstance(payload, str) else payload)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise MessageError(f"{name}: payload is not JSON: {exc}") from None
+        raise MessageError(f"{name}: payload is not JSON: {exc}") from exc
     if not isinstance(data, dict):
         raise MessageError(f"{name}: payload must be a JSON object, got {type(data).__name__}")
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        raise MessageError(f"{name}: {describe_validation_error(exc, model)}") from None
+        raise MessageError(f"{name}: {describe_validation_error(exc, model)}") from exc
 
 
 def encode(message: Message) -> bytes:

@@ -50,6 +50,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from gateway.config import AXIS_NAMES, CellConfig
+from gateway.errors import CellgateError
 from gateway.kinematics import PosePlatform
 from gateway.master import Master, drive_state
 from gateway.record import RunRecord
@@ -72,7 +73,7 @@ _ACTUAL_HISTORY = 1024
 _B1, _B2 = AXIS_NAMES.index("B1"), AXIS_NAMES.index("B2")
 
 
-class CommandError(ValueError):
+class CommandError(CellgateError, ValueError):
     """A command that does not apply in the current state; nothing was changed."""
 
 

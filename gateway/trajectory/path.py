@@ -47,7 +47,7 @@ def read_path(source: str | Path, max_bytes: int = MAX_PATH_BYTES, name: str | N
     try:
         fd = os.open(file, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
     except OSError as exc:
-        raise PathError(f"{name}: cannot read path file: {exc.strerror or exc}") from None
+        raise PathError(f"{name}: cannot read path file: {exc.strerror or exc}") from exc
     with os.fdopen(fd, "rb") as f:
         info = os.fstat(fd)
         if not stat.S_ISREG(info.st_mode):
@@ -61,7 +61,7 @@ def read_path(source: str | Path, max_bytes: int = MAX_PATH_BYTES, name: str | N
         text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
         line = data[: exc.start].count(b"\n") + 1
-        raise PathError(f"{name}:{line}: not UTF-8 text") from None
+        raise PathError(f"{name}:{line}: not UTF-8 text") from exc
     return parse_path(text, name)
 
 
@@ -94,8 +94,8 @@ def parse_path(text: str, name: str = "<path>") -> np.ndarray:
         for j, col in enumerate(order):
             try:
                 values[k, j] = float(cells[col])
-            except ValueError:
-                raise PathError(f"{name}:{n}: {PATH_COLUMNS[j]} is not a number") from None
+            except ValueError as exc:
+                raise PathError(f"{name}:{n}: {PATH_COLUMNS[j]} is not a number") from exc
     lines = [n for n, _ in rows[1:]]
     return check_path(values, name, lines)
 

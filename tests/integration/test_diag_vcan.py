@@ -19,7 +19,7 @@ import time
 
 import pytest
 
-from tools.cli.main import main
+from cellgate.main import main
 
 from .harness import Candump, DrivesProcess
 

@@ -61,7 +61,7 @@ def default_cell(tmp_path):
     drives = DrivesProcess([], log=tmp_path / "drives.err", config=str(cfg_path)).start()
     log = (tmp_path / "daemon.err").open("w+")
     daemon = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli.main", "run", "--config", str(cfg_path)], cwd=REPO, stderr=log
+        [sys.executable, "-m", "cellgate.main", "run", "--config", str(cfg_path)], cwd=REPO, stderr=log
     )
     deadline = time.monotonic() + 120
     while '"msg": "ready"' not in (tmp_path / "daemon.err").read_text():
@@ -98,7 +98,7 @@ def test_default_job_completes_at_8ms_through_stalls_of_1_5_and_5_cycles(default
     staller = threading.Thread(target=stalls)
     staller.start()
     out = subprocess.run(
-        [sys.executable, "-m", "tools.cli.main", "job", "start", "--wait", "--json", "--config", cfg_path],
+        [sys.executable, "-m", "cellgate.main", "job", "start", "--wait", "--json", "--config", cfg_path],
         cwd=REPO,
         capture_output=True,
         text=True,

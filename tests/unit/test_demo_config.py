@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from cellgate.demo.cell import demo_config
 from gateway.canbus import MULTICAST_GROUP
 from gateway.config import load_config
-from tools.demo.cell import demo_config
 
 
 def test_demo_config_bus_follows_where_the_drives_run(tmp_path):
@@ -24,8 +24,8 @@ def test_demo_config_bus_follows_where_the_drives_run(tmp_path):
 def test_demo_error_options_default_to_the_plant_calibration_error():
     import argparse
 
-    from drives.plant import CalibrationError
-    from tools.demo import error_args, error_of
+    from cellgate.demo import error_args, error_of
+    from cellgate.demo.plant import CalibrationError
 
     p = argparse.ArgumentParser()
     error_args(p)

@@ -13,10 +13,10 @@ import time
 import can
 import pytest
 
+from cellgate.main import main
 from drives import DriveSet
 from gateway.config import load_config
 from gateway.master.decode import log_line, read_log
-from tools.cli.main import main
 
 CHANNEL = "diag-unit"
 BUS = ["--bus", f"virtual:{CHANNEL}"]

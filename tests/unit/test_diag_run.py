@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from cellgate.main import main
 from drives import DriveSet
 from gateway.config import AXIS_NAMES, load_config
 from gateway.daemon import Gateway
 from gateway.record import RunRecord, read_record
 from gateway.rt.clock import MonotonicClock
-from tools.cli.main import main
 
 CHANNEL = "diag-run"
 BUS = ["--bus", f"virtual:{CHANNEL}"]
@@ -157,9 +157,9 @@ def test_plot_and_export_take_fields_they_do_not_know_and_mark_corrections(cfg, 
 
 
 def test_cycle_messages_use_only_the_fields_a_record_has(cfg, tmp_path):
-    from tools.cli.commands.export import CycleMessages
-    from tools.cli.commands.plot import plot_axes
-    from tools.cli.runs import Run
+    from cellgate.commands.export import CycleMessages
+    from cellgate.commands.plot import plot_axes
+    from cellgate.runs import Run
 
     fields = [("t_s", "<f8"), ("state", "u1"), ("ferr", "<f8", (5,)), ("stall_ms", "<f4"), ("held", "u1")]
     slim = np.zeros(4, dtype=fields)

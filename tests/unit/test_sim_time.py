@@ -10,10 +10,10 @@ import json
 
 import pytest
 
-from drives.plant import CalibrationError
+from cellgate.demo.plant import CalibrationError
+from cellgate.demo.simtime import run_sim
 from gateway.config import load_config
 from tools.bench import closed_loop
-from tools.demo.simtime import run_sim
 
 pytestmark = pytest.mark.slow
 WALL_FIELDS = ("wall_s",)

@@ -15,15 +15,12 @@ import argparse
 import json
 import sys
 from collections import Counter
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-
-from drives.plant import CalibrationError
+from cellgate.demo.plant import CalibrationError
+from cellgate.demo.simtime import run_sim
 from gateway.config import load_config
-from tools.demo.simtime import run_sim
 
 
 def main(argv: list[str] | None = None) -> int:

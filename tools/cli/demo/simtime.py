@@ -35,7 +35,6 @@ import numpy as np
 import yaml
 
 from drives.driveset import DriveSet
-from drives.plant import CalibrationError, CellPlant
 from gateway.config import AXIS_NAMES, CellConfig, load_config
 from gateway.daemon import Gateway
 from gateway.messaging.gateway import StartRequest
@@ -47,6 +46,7 @@ from vision.render import Effects, render_frame
 from vision.service import VisionService
 
 from .cell import record_figures
+from .plant import CalibrationError, CellPlant
 
 VISION_LATENCY_S = {"ellipse": 0.10, "lowrank": 0.10, "track": 0.012, "none": 0.012}
 """Capture to publication per stage, s: medians of tools/bench/vision.py (full solve ~100 ms,

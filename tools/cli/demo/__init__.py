@@ -1,5 +1,10 @@
 """The demo cell: `cellgate demo` in real time (cell.py) and in simulated time (simtime.py).
 
+One run is: the gateway daemon with the simulated drives on python-can's virtual bus (in this
+process), and, for the corrected run, the camera simulator fed by the cell plant (cellgate.demo.plant)
+and the vision service, each a separate process talking Zenoh on loopback. The nacelle is off its
+calibration by a known error; the run's final error is measured against the true nacelle.
+
 The calibration-error options are here, light to import: every `cellgate` command builds the demo's
 parser.
 """
@@ -9,7 +14,7 @@ from __future__ import annotations
 import argparse
 import math
 
-# drives.plant.CalibrationError's defaults (the brief's closed-loop case), repeated here so that
+# plant.CalibrationError's defaults (the closed-loop case), repeated here so that
 # building the parser imports nothing heavy; error_of builds the real object.
 _YAW, _PITCH, _OFFSET = 0.3, 0.2, (0.0, 3.0 / math.sqrt(2.0), 3.0 / math.sqrt(2.0))
 
@@ -27,6 +32,6 @@ def error_args(parser: argparse.ArgumentParser) -> None:
 
 
 def error_of(args: argparse.Namespace):
-    from drives.plant import CalibrationError
+    from .plant import CalibrationError
 
     return CalibrationError(args.yaw_error, args.pitch_error, tuple(args.offset))
