@@ -46,6 +46,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "clock, as fast as the CPU allows, deterministic for a seed",
     )
     p.add_argument("--seed", type=int, default=1, help="random seed of the simulated camera (--sim-time)")
+    p.add_argument(
+        "--plots",
+        type=Path,
+        metavar="DIR",
+        help="write the closed loop's figures (path, axes, measured deviation, nacelle estimate) "
+        "to DIR/<run>",
+    )
     error_args(p)
     p.set_defaults(func=run_demo)
 
@@ -64,8 +71,11 @@ def run_demo(args: argparse.Namespace) -> int:
         from ..demo.simtime import run_sim
 
         def one(name: str) -> dict:
-            keep = args.keep / name if args.keep else None
-            return run_sim(cfg, error, name == "corrected", seed=args.seed, log=progress, keep=keep)
+            keep = _keep(args, name)
+            run = run_sim(cfg, error, name == "corrected", seed=args.seed, log=progress, keep=keep)
+            if args.plots:
+                _figures(cfg, keep / "runs", args.plots / name, error)
+            return run
 
         return _report(
             args, error, {n: one(n) for n in ("corrected", "uncorrected") if args.only in (None, n)}
@@ -80,15 +90,32 @@ def run_demo(args: argparse.Namespace) -> int:
     runs = {}
     for name in ("corrected", "uncorrected"):
         if args.only in (None, name):
+            keep = _keep(args, name)
             runs[name] = run_once(
                 cfg,
                 error,
                 corrected=(name == "corrected"),
                 log=progress,
                 drives_process=args.drives != "daemon",
-                keep=args.keep / name if args.keep else None,
+                keep=keep,
             )
+            if args.plots:
+                _figures(cfg, keep / "runs", args.plots / name, error)
     return _report(args, error, runs)
+
+
+def _keep(args: argparse.Namespace, name: str) -> Path | None:
+    """Where a run is kept: --keep DIR, else --plots DIR (the figures need its record), else nowhere."""
+    root = args.keep or args.plots
+    return root / name if root else None
+
+
+def _figures(cfg, records: Path, out: Path, error) -> None:
+    from ..demo.figures import write_figures
+
+    truth = [*error.offset_mm, error.pitch_deg, error.yaw_deg]
+    for path in write_figures(cfg, records, out, truth):
+        print(f"wrote {path}", file=sys.stderr)
 
 
 def _report(args: argparse.Namespace, error, runs: dict) -> int:
