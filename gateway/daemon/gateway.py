@@ -43,7 +43,7 @@ from gateway.trajectory import plan_move
 from .jobs import read_job
 
 log = logging.getLogger(__name__)
-_IMMEDIATE = ("status", "pause", "abort")
+IMMEDIATE_VERBS = ("status", "pause", "abort")
 """Verbs that never wait behind another command."""
 
 
@@ -178,14 +178,14 @@ class Gateway:
             raise CommandError(f"unknown command {verb!r}")
         if verb == "start":  # the job file is read before anything waits (gateway.daemon.jobs)
             request = read_job(self.cfg, request)
-        if verb in _IMMEDIATE:
+        if verb in IMMEDIATE_VERBS:
             result = handler(request)
         else:
             if not self._busy.acquire(blocking=False):
                 raise CommandError(f"busy: {self._running} in progress (abort cancels it)")
             try:
+                self._cancel.clear()  # before _running: an abort that sees the command cancels it
                 self._running = verb
-                self._cancel.clear()
                 result = handler(request)
             finally:
                 self._running = None
@@ -193,6 +193,11 @@ class Gateway:
         if verb != "status":  # a status query is no event: the status is published anyway
             self.loop.event("command", verb=verb, result=result)
         return result
+
+    @property
+    def running_command(self) -> str | None:
+        """The long command in progress (start, resume, move, reset, align), or None."""
+        return self._running
 
     def _cmd_status(self, request) -> dict:
         return self.status()
@@ -227,8 +232,11 @@ class Gateway:
     def _cmd_abort(self, request) -> dict:
         running = self._running
         self._cancel.set()
-        if running is None or self.loop.state in (S.RUNNING, S.MOVING, S.PAUSING, S.PAUSED):
+        try:
             self.loop.abort()
+        except CommandError:
+            if running is None:  # nothing moved and nothing was running: say so
+                raise
         return {"state": self.loop.state, "cancelled": running}
 
     def _cmd_move(self, request) -> dict:
@@ -300,7 +308,7 @@ class Gateway:
                 link.active = True
         off = [lk for lk in master.links if lk in lost or lk.state != "OPERATION ENABLED"]
         master.enable(off)
-        self._wait(lambda: all(loop.enabled), 1.0, "the loop to see every drive enabled")
+        self._wait(lambda: all(loop.enabled), 2.0, "the loop to see every drive enabled")
         self._require_feedback()
         loop.clear_fault()
         return {

@@ -19,7 +19,7 @@ from collections import OrderedDict
 from gateway.messaging import KeySpace, decode, encode
 from gateway.messaging.gateway import REQUESTS, VERBS, CommandReply, GatewayStatus
 
-from .gateway import Gateway
+from .gateway import IMMEDIATE_VERBS, Gateway
 
 log = logging.getLogger(__name__)
 
@@ -89,8 +89,17 @@ class ZenohService:
             return self._seq
 
     def _on_query(self, query) -> None:
+        """Zenoh delivers the queries of one queryable one after the other: status, pause and abort
+        are answered here, a long command (start, move, reset, align...) on a thread of its own, so
+        an abort never waits behind an align."""
+        verb = self._verbs.get(str(query.key_expr))
+        if verb in IMMEDIATE_VERBS or verb is None:
+            self._answer(query, verb)
+        else:
+            threading.Thread(target=self._answer, args=(query, verb), name=f"cmd-{verb}", daemon=True).start()
+
+    def _answer(self, query, verb: str | None) -> None:
         key = str(query.key_expr)
-        verb = self._verbs.get(key)
         try:
             if verb is None:
                 exact = self.keys.gateway_cmd("<verb>")
@@ -107,10 +116,18 @@ class ZenohService:
                 ok, answer = self.answers.answer(request.request_id, what, lambda: self._run(verb, request))
         except Exception as exc:  # a request refused before it could run
             ok, answer = False, self._refusal(verb or "?", exc)
-        if ok:
-            query.reply(query.key_expr, answer)
-        else:
-            query.reply_err(answer)
+        try:
+            if ok:
+                query.reply(query.key_expr, answer)
+            else:
+                query.reply_err(answer)
+        finally:
+            # Finalize now: the client's get delivers its (consolidated) reply only when every
+            # queryable has dropped its query, and a reference kept by a cycle while the real-time
+            # loop has the garbage collector off would hold it until the client's timeout.
+            drop = getattr(query, "drop", None)
+            if drop is not None:
+                drop()
 
     def _run(self, verb: str, request) -> tuple[bool, bytes]:
         """(ok, the encoded CommandReply) of one command; every refusal is answered, none kills the daemon."""

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from gateway.config import CellConfig, ConfigError
 from gateway.config.zenoh import CREDENTIALS_ENV, endpoint_host
+from gateway.errors import CellgateError
 
 PATH_KEYS = (
     "transport/auth/usrpwd/dictionary_file",
@@ -111,7 +112,7 @@ def zenoh_config(cfg: CellConfig, hub: bool = False):
     return conf
 
 
-class HubUnreachable(ConnectionError):
+class HubUnreachable(CellgateError, ConnectionError):
     """The hub cannot listen, or a client-mode session could not join it; one line saying why."""
 
 

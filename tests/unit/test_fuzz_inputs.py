@@ -165,7 +165,11 @@ def test_a_command_runs_only_on_its_exact_key_with_a_valid_request(service, key,
     svc, ran = service
     ran.clear()
     query = _Query(key, raw)
-    svc._on_query(query)
+    svc._on_query(query)  # a long command is answered from a thread of its own
+    deadline = time.monotonic() + 5.0
+    while not query.replies and time.monotonic() < deadline:
+        time.sleep(0.001)
+    time.sleep(0.01)  # and only once
     assert len(query.replies) == 1
     kind, answer = query.replies[0]
     reply = decode(CommandReply, answer)

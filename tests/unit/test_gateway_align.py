@@ -133,8 +133,8 @@ def test_abort_is_answered_at_once_while_an_align_runs(cell):
     thread = threading.Thread(target=run_align)
     thread.start()
     deadline = time.monotonic() + 30.0
-    while gw.loop.state != "MOVING":  # the align's first move
-        assert time.monotonic() < deadline, "the align never moved"
+    while gw.running_command != "align":
+        assert time.monotonic() < deadline, "the align never started"
         time.sleep(0.002)
     sent = time.monotonic()
     reply = client.command("abort", timeout=5.0)
@@ -143,3 +143,4 @@ def test_abort_is_answered_at_once_while_an_align_runs(cell):
     assert took < 0.1, took
     assert reply["cancelled"] == "align"
     assert "cancelled by abort" in outcome.get("error", "") or "cancelled" in str(outcome.get("result"))
+    assert gw.running_command is None and gw.loop.state == "IDLE"
