@@ -152,8 +152,10 @@ class Candump:
 class DrivesProcess:
     """A `cellgate drives` process on vcan0 (all configured axes), with its stdin runtime control."""
 
-    def __init__(self, args: list[str], log: Path, config: str | None = None) -> None:
-        self.args, self.log, self.config = args, log, config
+    def __init__(self, args: list[str], log: Path, config: str | None = None, fifo: int = 0) -> None:
+        """fifo > 0: the process runs SCHED_FIFO at that priority, as real drives answer within their
+        cycle whatever the PC does."""
+        self.args, self.log, self.config, self.fifo = args, log, config, fifo
         self.proc: subprocess.Popen | None = None
         self.ready: dict = {}
         self._lines: list[str] = []
@@ -167,8 +169,20 @@ class DrivesProcess:
             "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])),
         }
         self._err = self.log.open("wb")
+        fifo = self.fifo
+
+        def realtime() -> None:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
+
         self.proc = subprocess.Popen(
-            cmd, cwd=REPO, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._err, text=True
+            cmd,
+            cwd=REPO,
+            env=env,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=self._err,
+            text=True,
+            preexec_fn=realtime if fifo > 0 else None,
         )
         threading.Thread(target=self._read, daemon=True).start()
         line = self._next_line(timeout)

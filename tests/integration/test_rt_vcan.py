@@ -29,6 +29,8 @@ from gateway.record import latest_record, read_record
 from .harness import REPO, DrivesProcess
 
 pytestmark = pytest.mark.vcan
+JOB = ["nice", "-n", "10", sys.executable, "-m", "cellgate.main", "job", "start", "--wait", "--json"]
+"""The operator's client, below the cell's real-time processes."""
 
 
 def _free_port() -> int:
@@ -58,7 +60,8 @@ def default_cell(tmp_path):
     }
     cfg_path = tmp_path / "cell.yaml"
     cfg_path.write_text(yaml.safe_dump(data))
-    drives = DrivesProcess([], log=tmp_path / "drives.err", config=str(cfg_path)).start()
+    # as deployed: real drives answer within their cycle, the loop runs SCHED_FIFO 50
+    drives = DrivesProcess([], log=tmp_path / "drives.err", config=str(cfg_path), fifo=45).start()
     log = (tmp_path / "daemon.err").open("w+")
     daemon = subprocess.Popen(
         [sys.executable, "-m", "cellgate.main", "run", "--config", str(cfg_path)], cwd=REPO, stderr=log
@@ -68,7 +71,7 @@ def default_cell(tmp_path):
         assert daemon.poll() is None, (tmp_path / "daemon.err").read_text()[-3000:]
         assert time.monotonic() < deadline, "daemon not ready"
         time.sleep(0.2)
-    yield cfg_path, daemon
+    yield cfg_path, daemon, tmp_path
     daemon.terminate()
     try:
         daemon.wait(timeout=30)
@@ -86,7 +89,7 @@ def _stall(pid: int, seconds: float) -> None:
 
 
 def test_default_job_completes_at_8ms_through_stalls_of_1_5_and_5_cycles(default_cell):
-    cfg_path, daemon = default_cell
+    cfg_path, daemon, tmp = default_cell
     cfg = load_config(cfg_path)
 
     def stalls() -> None:
@@ -98,14 +101,15 @@ def test_default_job_completes_at_8ms_through_stalls_of_1_5_and_5_cycles(default
     staller = threading.Thread(target=stalls)
     staller.start()
     out = subprocess.run(
-        [sys.executable, "-m", "cellgate.main", "job", "start", "--wait", "--json", "--config", cfg_path],
+        [*JOB, "--config", str(cfg_path)],
         cwd=REPO,
         capture_output=True,
         text=True,
         timeout=400,
     )
     staller.join()
-    assert out.returncode == 0, out.stdout + out.stderr
+    log = (tmp / "daemon.err").read_text()[-3000:] + (tmp / "drives.err").read_text()[-1500:]
+    assert out.returncode == 0, out.stdout + out.stderr + log
     assert json.loads(out.stdout)["final"]["state"] == "completed"
 
     time.sleep(1.0)  # the record's writer flushes every 0.2 s
