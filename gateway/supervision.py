@@ -14,7 +14,8 @@ Causes (`Fault.kind`):
 - limit: a target that is, or within gateway.limit_margin_cycles would be, beyond an axis limit
   (checked by the loop's IK/limit step, reported through the same Fault).
 
-Heartbeat age is wall time (time.monotonic_ns) even when the loop runs on a stepped clock: the
+Heartbeat age is wall time (time.monotonic_ns) even when the loop runs on a stepped clock, and it
+counts only the time the gateway was listening (Master.read: a stall of the PC is no silent drive); the
 drives produce heartbeats in real time. Checks allocate nothing unless they find a fault.
 """
 

@@ -140,6 +140,8 @@ class Master:
         self.kernel_sync = False
         self.last_sync_ns = 0
         self.last_sync_stamp = 0.0
+        self._last_read_ns = 0
+        self._read_slack_ns = round(2 * cfg.cycle_s * 1e9)
         """Receive timestamp (wall clock, from the kernel) of the newest kernel-timed SYNC read back."""
 
     # -- lifecycle ---------------------------------------------------------------------------
@@ -329,6 +331,7 @@ class Master:
     # -- reception in the cyclic phase ------------------------------------------------------------
     def take_reception(self) -> None:
         """From now on the calling thread receives, through `read()`: stop canopen's notifier thread."""
+        self._last_read_ns = 0
         if self.network.notifier is not None:
             self.network.notifier.stop(2 * self.network.NOTIFIER_CYCLE + 1.0)
             self.network.notifier = None
@@ -347,6 +350,7 @@ class Master:
         The limit bounds the time a flooded bus can take from the cycle; the rest waits its turn.
         """
         bus, listeners = self._bus, self.network.listeners
+        self._excuse_stall()
         deadline = time.monotonic() + (timeout_s if until is not None else 0.0)
         for _ in range(limit):
             if until is not None and until():
@@ -357,6 +361,22 @@ class Master:
             for listener in listeners:
                 listener.on_message_received(msg)
         return until is None or until()
+
+    def _excuse_stall(self) -> None:
+        """A heartbeat's age counts only the time the gateway was listening.
+
+        When this process (or the whole machine) stalled between two reads for longer than two
+        cycles, nobody read the bus: the drives' heartbeats of that time are not late, they were
+        not read, or (the machine stalled) not sent. Every link's last heartbeat is moved on by the
+        gap, so a stall of the PC is never taken for a silent drive; a drive that really fell silent
+        is still caught within the heartbeat timeout of listening time.
+        """
+        now = time.monotonic_ns()
+        gap = now - self._last_read_ns - self._read_slack_ns if self._last_read_ns else 0
+        self._last_read_ns = now
+        if gap > 0:
+            for link in self.links:
+                link.heartbeat_ns += gap
 
     # -- callbacks (where frames are dispatched: read() or canopen's notifier) -------------------
     def _heartbeat_cb(self, link: AxisLink):

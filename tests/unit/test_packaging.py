@@ -106,5 +106,11 @@ def test_wheel_installs_and_runs_from_any_directory(tmp_path):
     assert (work / "p.csv").read_text().count("\n") > 100
     where = run(str(python), "-c", "import gateway.config as c; print(c.PROJECT_CONFIG_DIR)")
     assert Path(where.stdout.strip()).is_relative_to(site), where.stderr
+    # the whole cell in simulated time from the wheel (the uncorrected run: the corrected one adds
+    # only the vision service, whose modules are imported here too)
+    sim = run(str(venv / "bin" / "cellgate"), "demo", "--sim-time", "--only", "uncorrected", "--json")
+    assert sim.returncode == 0, sim.stderr[-2000:]
+    assert json.loads(sim.stdout)["uncorrected"]["job"] == "completed"
+    assert run(str(python), "-c", "import cellgate.demo.simtime, vision.service").returncode == 0
     no_tools = run(str(python), "-c", "import tools")
     assert no_tools.returncode == 1 and "No module named 'tools'" in no_tools.stderr
