@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections import Counter
 from types import SimpleNamespace
 
 import numpy as np
@@ -184,20 +183,8 @@ def test_a_command_runs_only_on_its_exact_key_with_a_valid_request(service, key,
 
 # -- vision poses into the correction worker ----------------------------------------------------------
 @pytest.fixture
-def worker(cfg):
-    from gateway.daemon.corrections import CorrectionWorker
-
-    counts = Counter()
-    corrector = SimpleNamespace(
-        cfg=cfg,
-        refuse=lambda kind, reason: counts.update([kind]),
-        handle=lambda message, now: counts.update(["handled"]),
-        tick=lambda now: None,
-    )
-    session = SimpleNamespace(declare_subscriber=lambda key, cb: SimpleNamespace(undeclare=lambda: None))
-    w = CorrectionWorker(corrector, session)
-    yield w, counts
-    w.close()
+def worker(correction_worker):
+    return correction_worker
 
 
 @FUZZ

@@ -10,7 +10,6 @@ import json
 import os
 import subprocess
 import time
-from collections import Counter
 from types import SimpleNamespace
 
 import numpy as np
@@ -136,26 +135,13 @@ class _Sample:
         self.source_info = None
 
 
-def test_a_repeated_vision_pose_is_refused_and_counted(cfg):
-    from gateway.daemon.corrections import CorrectionWorker
-
-    seen = Counter()
-    corrector = SimpleNamespace(
-        cfg=cfg,
-        refuse=lambda kind, reason: seen.update([kind]),
-        handle=lambda message, now: seen.update(["handled"]),
-        tick=lambda now: None,
-    )
-    session = SimpleNamespace(declare_subscriber=lambda key, cb: SimpleNamespace(undeclare=lambda: None))
-    worker = CorrectionWorker(corrector, session)
+def test_a_repeated_vision_pose_is_refused_and_counted(correction_worker):
+    worker, seen = correction_worker
     pose = {"stamp": time.time(), "seq": 7, "position_mm": [0.0, -15.0, 0.0], "rpy_deg": [None, 0.0, 0.0]}
     payload = json.dumps({**pose, "valid": True, "stage": "track"}).encode()
-    try:
-        for _ in range(5):
-            worker._on_sample(_Sample(payload))
-        time.sleep(0.1)
-    finally:
-        worker.close()
+    for _ in range(5):
+        worker._on_sample(_Sample(payload))
+    time.sleep(0.1)
     assert seen["replayed"] == 4 and seen["handled"] == 1
 
 
