@@ -536,6 +536,14 @@ class SimDrive:
             if network is not None:
                 network.send_message(cob_id, frame)
 
+    def excuse(self, seconds: float) -> None:
+        """The simulator stood still for `seconds`: its watchdogs do not count that time."""
+        with self.lock:
+            self.last_sync += seconds
+            self.enabled_at += seconds
+            if self.master_seen:
+                self.master_seen += seconds
+
     def poll(self, now: float) -> None:
         """Called by the drive set's clock between SYNCs: free-running ticks and the watchdogs."""
         with self.lock:

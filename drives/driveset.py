@@ -115,6 +115,10 @@ class DriveSet:
         one, never with one. A watchdog wake-up that coincided with the SYNC every few cycles delayed
         a real-time master's SYNC on the shared CPUs (tools/bench/rt_loop.py: 1 cycle in 5 late by
         50-300 us).
+
+        A real drive's watchdogs run on its own hardware. When this simulator's process (or the PC)
+        stalls, the SYNCs and heartbeats of that time wait in the socket, unread: a wake-up that
+        comes that late excuses the stall (SimDrive.excuse) before the watchdogs judge.
         """
         drives = list(self)
         resolution = max(self.cfg.cycle_s, 0.005)
@@ -128,7 +132,10 @@ class DriveSet:
             if self._stop.wait(wake - now):
                 return
             now = time.monotonic()
+            stalled = now - wake - 2 * resolution
             for drive in drives:
+                if stalled > 0:  # this process or the machine stood still, not the bus: see excuse()
+                    drive.excuse(stalled)
                 drive.poll(now)
 
     def status(self) -> list[dict]:
