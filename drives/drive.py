@@ -538,11 +538,12 @@ class SimDrive:
 
     def excuse(self, seconds: float) -> None:
         """The simulator stood still for `seconds`: its watchdogs do not count that time."""
-        with self.lock:
-            self.last_sync += seconds
-            self.enabled_at += seconds
+        now = time.monotonic()
+        with self.lock:  # never into the future: what arrived after the stall is already counted
+            self.last_sync = min(self.last_sync + seconds, now)
+            self.enabled_at = min(self.enabled_at + seconds, now)
             if self.master_seen:
-                self.master_seen += seconds
+                self.master_seen = min(self.master_seen + seconds, now)
 
     def poll(self, now: float) -> None:
         """Called by the drive set's clock between SYNCs: free-running ticks and the watchdogs."""

@@ -174,12 +174,3 @@ def _bounded(
         return None, "no correction authority left within max_total_mm/max_total_deg"
     notes.append(f"clipped to {low:.3f} of the step by max_total_mm/max_total_deg")
     return scaled(nT, centre, low), ", ".join(notes)
-
-
-def _swing(a: np.ndarray, b: np.ndarray) -> Rotation:
-    """The smallest rotation taking unit vector a onto unit vector b (no twist about them)."""
-    axis = np.cross(a, b)
-    s, cos = float(np.linalg.norm(axis)), float(a @ b)
-    if s < 1e-15:
-        return Rotation.identity()
-    return Rotation.from_rotvec(axis / s * math.atan2(s, cos))

@@ -84,7 +84,6 @@ class Corrector:
         """(commanded target pose at rest, since when) while the loop holds."""
         self._path_plan = None
         """The newest plan of the job's path (its last phase), with the corrections it carries."""
-        self._final_since = 0.0
 
     # -- entry points -----------------------------------------------------------------------------
     def handle(self, message: dict, now: float) -> None:
@@ -174,7 +173,8 @@ class Corrector:
             if not self._plans or self._plans[-1][0] is not pb.plan:
                 self._plans.append((pb.plan, now - snap.u * pb.plan.dt))
                 del self._plans[:-8]
-                if job is not None and job.phase == len(job.plans) - 1 and snap.state == S.RUNNING:
+                on_path = job is not None and job.phase == len(job.plans) - 1 and snap.state == S.RUNNING
+                if on_path and not snap.rejoining:
                     self._path_plan = pb.plan
         elif snap.state == S.IDLE and self._rest is None:
             q = [c / p for c, p in zip(snap.cmd, self.loop.cpu)]
@@ -220,6 +220,7 @@ class Corrector:
             and pb is not None
             and not pb.ramping
             and pb.rate == 1.0
+            and not snap.rejoining
         )
         if not est.trusted or not streaming:
             return
@@ -236,7 +237,11 @@ class Corrector:
         T = new_plan.correction
         rotvec = Rotation.from_matrix(T[:3, :3]).as_rotvec(degrees=True)
         correction = [float(v) for v in np.concatenate([T[:3, 3], rotvec])]
-        if self.loop.offer_replan(pb, new_plan, index, correction):
+        try:
+            offered = self.loop.offer_replan(pb, new_plan, index, correction)
+        except TimeoutError as exc:
+            return self._count("skipped", f"replan not taken: {exc}")
+        if offered:
             self.counts["applied"] += 1
             self.last_reason = why
             self.loop.event("correction", reason=why, index=index, correction=correction)
@@ -254,7 +259,6 @@ class Corrector:
             if job is None or job.id != self._job_id or job.state != "completed" or self._rest is None:
                 return
             final = self.final = {"state": "dwell", "moves": 0, "started": now, "seconds": 0.0}
-            self._final_since = now
         if final["state"] in ("done", "failed"):
             return
         final["seconds"] = now - final["started"]
@@ -262,7 +266,7 @@ class Corrector:
             return self._final_end("failed", f"fault: {snap.fault.message if snap.fault else ''}")
         if final["state"] == "moving":
             if snap.state == S.IDLE and self._rest is not None:
-                final["state"], self._final_since = "dwell", now
+                final["state"] = "dwell"
             return
         if snap.state != S.IDLE or self._rest is None or now - self._rest[1] < c.final_dwell_s:
             return
@@ -280,7 +284,7 @@ class Corrector:
             self.loop.move(
                 plan_move(self.gw.platform, q_now, _pose5(goal), self.cfg.cycle_s), name="final alignment"
             )
-        except (ValueError, RuntimeError) as exc:  # a limit, the workspace, a refused move
+        except (ValueError, RuntimeError, TimeoutError) as exc:  # a limit, the workspace, a refused move
             return self._final_end("failed", f"move: {exc}")
         final["moves"] += 1
         final["state"] = "moving"
@@ -338,9 +342,13 @@ class CorrectionWorker:
                 if self._stop:
                     return
                 pose, self._latest = self._latest, None
-            if pose is not None:
-                self.corrector.handle(pose.model_dump(), time.time())
-            self.corrector.tick(time.time())
+            try:
+                if pose is not None:
+                    self.corrector.handle(pose.model_dump(), time.time())
+                self.corrector.tick(time.time())
+            except Exception as exc:  # one bad step must not end the corrections for good
+                log.exception("correction step failed", extra={"fields": {"error": str(exc)}})
+                self.corrector.refuse("rejected", f"internal: {type(exc).__name__}: {exc}")
 
     def close(self) -> None:
         with self._wake:

@@ -19,6 +19,7 @@ move_to(pose, timeout) through the normal real-time path.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import logging
 import threading
@@ -139,23 +140,26 @@ class Gateway:
         return self._thread.native_id if self._thread is not None else None
 
     def deactivate(self) -> None:
-        """Controlled stop of any motion, disable every drive, stop the loop."""
+        """Controlled stop of any motion, disable every drive, stop the loop (whatever runs)."""
         loop = self.loop
         if self._thread is None:
             return
-        self._cancel.set()
-        if loop.state in (S.RUNNING, S.MOVING, S.PAUSING):
-            loop.abort()
+        self._cancel.set()  # a long command in progress gives up at its next wait
         try:
-            self._wait(lambda: loop.playback is None or loop.playback.stopped, 30.0, "the controlled stop")
-            loop.begin_disabling("deactivate")
+            with contextlib.suppress(CommandError):  # nothing moving (any more)
+                loop.abort()
+            self._wait(
+                lambda: loop.playback is None or loop.playback.stopped, 30.0, "the controlled stop", True
+            )
+            loop.begin_disabling("deactivate")  # drives leaving ENABLED is no fault now
             self.master.disable()
-        except (MasterError, TimeoutError) as exc:
+        except (MasterError, TimeoutError, CommandError) as exc:
             log.error("deactivate", extra={"fields": {"error": str(exc)}})
-        loop.stop()
-        self._thread.join(timeout=5.0)
-        self.master.stop_kernel_sync()
-        self._thread = None
+        finally:
+            loop.stop()
+            self._thread.join(timeout=5.0)
+            self.master.stop_kernel_sync()
+            self._thread = None
         loop.event("deactivated")
 
     def close(self) -> None:
@@ -348,12 +352,12 @@ class Gateway:
         if self.loop.state == S.FAULT:
             raise CommandError(f"motion stopped by a fault: {self.loop.fault.message}")
 
-    def _wait(self, predicate, timeout: float, what: str) -> None:
+    def _wait(self, predicate, timeout: float, what: str, shutting_down: bool = False) -> None:
         """Wait for `predicate`; TimeoutError after `timeout`, CommandError once abort cancelled the
-        command in progress."""
+        command in progress (not while shutting down, which cancels it itself)."""
         deadline = time.monotonic() + timeout
         while not predicate():
-            if self._running is not None and self._cancel.is_set():
+            if not shutting_down and self._running is not None and self._cancel.is_set():
                 raise CommandError(f"{self._running} cancelled by abort while waiting for {what}")
             if time.monotonic() > deadline:
                 raise TimeoutError(f"timed out after {timeout:g} s waiting for {what}")

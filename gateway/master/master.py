@@ -140,9 +140,9 @@ class Master:
         self.kernel_sync = False
         self.last_sync_ns = 0
         self.last_sync_stamp = 0.0
+        """Receive timestamp (wall clock, from the kernel) of the newest kernel-timed SYNC read back."""
         self._last_read_ns = 0
         self._read_slack_ns = round(2 * cfg.cycle_s * 1e9)
-        """Receive timestamp (wall clock, from the kernel) of the newest kernel-timed SYNC read back."""
 
     # -- lifecycle ---------------------------------------------------------------------------
     def open(self) -> Master:
@@ -352,15 +352,18 @@ class Master:
         bus, listeners = self._bus, self.network.listeners
         self._excuse_stall()
         deadline = time.monotonic() + (timeout_s if until is not None else 0.0)
-        for _ in range(limit):
-            if until is not None and until():
-                return True
-            msg = bus.recv(max(0.0, deadline - time.monotonic()))
-            if msg is None:  # nothing queued, and no time left to wait
-                break
-            for listener in listeners:
-                listener.on_message_received(msg)
-        return until is None or until()
+        try:
+            for _ in range(limit):
+                if until is not None and until():
+                    return True
+                msg = bus.recv(max(0.0, deadline - time.monotonic()))
+                if msg is None:  # nothing queued, and no time left to wait
+                    break
+                for listener in listeners:
+                    listener.on_message_received(msg)
+            return until is None or until()
+        finally:
+            self._last_read_ns = time.monotonic_ns()  # time spent reading is listening time
 
     def _excuse_stall(self) -> None:
         """A heartbeat's age counts only the time the gateway was listening.
@@ -373,7 +376,6 @@ class Master:
         """
         now = time.monotonic_ns()
         gap = now - self._last_read_ns - self._read_slack_ns if self._last_read_ns else 0
-        self._last_read_ns = now
         if gap > 0:
             for link in self.links:
                 link.heartbeat_ns += gap

@@ -73,6 +73,14 @@ _ACTUAL_HISTORY = 1024
 _B1, _B2 = AXIS_NAMES.index("B1"), AXIS_NAMES.index("B2")
 
 
+class _NoLink:
+    actual = statusword = 0
+    nmt_state = -1
+
+
+_NO_LINK = _NoLink()
+
+
 class CommandError(CellgateError, ValueError):
     """A command that does not apply in the current state; nothing was changed."""
 
@@ -133,21 +141,37 @@ class Snapshot:
     u: float
     pending: bool
     """A replanned plan waits to be swapped in."""
+    rejoining: bool
+    """A rejoin move back onto a paused path plays (no replan applies to it)."""
     held: bool
 
 
 class _Command:
     """A queued command: run by the loop at a cycle's start; the caller waits for its outcome."""
 
-    __slots__ = ("done", "error", "fn", "result")
+    __slots__ = ("cancelled", "done", "error", "fn", "lock", "result")
 
     def __init__(self, fn: Callable[[], object]):
         self.fn = fn
         self.done = threading.Event()
+        self.lock = threading.Lock()
+        self.cancelled = False
         self.result = None
         self.error: BaseException | None = None
 
+    def cancel(self) -> bool:
+        """The caller gave up: never run it (False if it already ran)."""
+        with self.lock:
+            self.cancelled = not self.done.is_set()
+            return self.cancelled
+
     def run(self) -> None:
+        with self.lock:
+            if self.cancelled:
+                return
+            self._run()
+
+    def _run(self) -> None:
         try:
             self.result = self.fn()
         except BaseException as exc:  # handed to the waiting caller, never raised in the cycle
@@ -309,7 +333,9 @@ class RtLoop:
             return fn()
         command = _Command(fn)
         self._commands.append(command)
-        if not command.done.wait(timeout_s):
+        if self._thread_id is None:  # the loop stopped meanwhile: nobody else will run it
+            self._drain_commands()
+        if not command.done.wait(timeout_s) and command.cancel():
             raise TimeoutError(f"the real-time loop did not take the command within {timeout_s:g} s")
         if command.error is not None:
             raise command.error
@@ -367,7 +393,8 @@ class RtLoop:
                     held_axis = self.override[i]
                     cmd[i] = round((q[i] if held_axis is None else held_axis) * self.cpu[i])
                 # else: keep the last good target on this axis; the fault below stops the rest
-            self._couple_sliders(q, cmd)
+            if bad is None:
+                self._couple_sliders(q, cmd)
             self._advance_job()
         else:  # the same targets again (see the module docstring); a disabled axis follows itself
             bad = None
@@ -487,7 +514,7 @@ class RtLoop:
         cmd[follower] = round((actual + planned) * self.cpu[follower])
 
     def _snapshot(self, deadline: int, held: bool) -> Snapshot:
-        links = self.master.links
+        links = self.master.links or [_NO_LINK] * 5  # before open(): five silent axes
         pb = self.playback
         return Snapshot(
             cycle=self.cycle,
@@ -507,12 +534,19 @@ class RtLoop:
             playback=pb,
             u=pb.u if pb is not None else 0.0,
             pending=self.pending is not None,
+            rejoining=self.rejoin_to is not None,
             held=held,
         )
 
     def _take_replan(self, new: Playback, index: int, old: Playback, correction: list[float]) -> bool:
         """Swap in a replanned plan whose sample 0 is `old`'s sample `index`; True when done with it."""
-        if self.playback is not old or self.state != S.RUNNING or old.ramping or old.rate != 1.0:
+        if (
+            self.playback is not old
+            or self.state != S.RUNNING
+            or old.ramping
+            or old.rate != 1.0
+            or self.rejoin_to is not None
+        ):
             return True  # the plan it was made from is gone or not streaming at full rate: drop it
         if old.u + old.step < index:
             return False  # not there yet: keep it for a later cycle
@@ -529,7 +563,7 @@ class RtLoop:
         new = Playback(new_plan, self.cycle_s, name=old.name)
 
         def offer() -> bool:
-            if self.playback is not old or old.u > index:
+            if self.playback is not old or old.u > index or self.rejoin_to is not None:
                 return False
             self.pending = (new, index, old, correction)
             return True
@@ -832,7 +866,8 @@ class RtLoop:
             "state": snap.state,
             "fault": snap.fault.as_dict() if snap.fault else None,
             "axes": axes,
-            "job": snap.job.as_dict(snap.playback) if snap.job is not None else None,
+            # a move after the job (the final alignment) is not the job's progress
+            "job": snap.job.as_dict(snap.playback if snap.job is self.job else None) if snap.job else None,
             "pose": [v if math.isfinite(v) else None for v in snap.pose],
             "correction": list(snap.correction),
             "cycle": {

@@ -114,6 +114,7 @@ class SimCamera:
                 return
             self.started = True
             self.clock.epoch_ns = now_ns - 10**9  # the job starts at stamp 1.0 s
+            return  # this snapshot was stamped before the epoch: begin with the next one
         rel = now_ns - self.clock.epoch_ns
         t = self.clock.stamp()
         while self.due and self.due[0][0] <= rel:
