@@ -205,6 +205,7 @@ class RtLoop:
         self.lower = [a.min for a in axes]
         self.upper = [a.max for a in axes]
         self.amax = [a.amax for a in axes]
+        self._vmax_counts = [int(a.vmax * self.cycle_s * a.counts_per_unit) for a in axes]
         self.end_tol = [cfg.gateway.end_tolerance * a.following_error_window for a in axes]
         self.supervisor = Supervisor(cfg)
         self.stats = CycleStats()
@@ -386,6 +387,7 @@ class RtLoop:
             # 3. limit check: finite and inside every axis's travel, now and a few cycles ahead ----
             bad = self._limit_problem(q, ahead)
             cmd = self.cmd
+            before = (cmd[_B1], cmd[_B2])
             for i in range(5):
                 if not self.enabled[i]:
                     cmd[i] = links[i].actual
@@ -394,7 +396,7 @@ class RtLoop:
                     cmd[i] = round((q[i] if held_axis is None else held_axis) * self.cpu[i])
                 # else: keep the last good target on this axis; the fault below stops the rest
             if bad is None:
-                self._couple_sliders(q, cmd)
+                self._couple_sliders(q, cmd, before)
             self._advance_job()
         else:  # the same targets again (see the module docstring); a disabled axis follows itself
             bad = None
@@ -501,17 +503,28 @@ class RtLoop:
         self.snapshot_now = self._snapshot(deadline, held)
         return nxt
 
-    def _couple_sliders(self, q, cmd: list[int]) -> None:
+    def _couple_sliders(self, q, cmd: list[int], before: tuple[int, int]) -> None:
         """The scissor's two sliders B1 and B2 are one mechanism: when one drive is out (faulted,
         disabled, braking on its own ramp), the other follows its actual position at the plan's
-        difference, so the platform's pitch stays the planned one while both come to rest."""
+        difference, so the platform's pitch stays the planned one while both come to rest. The
+        follower's target moves at most vmax per cycle (the drive's own step limit)."""
         i, j = _B1, _B2
         if self.enabled[i] == self.enabled[j]:
             return
         out, follower = (i, j) if not self.enabled[i] else (j, i)
         planned = q[follower] - q[out]
         actual = self.master.links[out].actual / self.cpu[out]
-        cmd[follower] = round((actual + planned) * self.cpu[follower])
+        last = before[0 if follower == i else 1]
+        step = self._vmax_counts[follower]
+        wanted = round((actual + planned) * self.cpu[follower])
+        cmd[follower] = last + max(-step, min(step, wanted - last))
+        # once the partner is back the follower stays here (no jump back onto the plan): a resume
+        # rejoins the path from where both are
+        target = cmd[follower] / self.cpu[follower]
+        if self.playback is not None:
+            self.override[follower] = target
+        else:
+            self.hold_q[follower] = target
 
     def _snapshot(self, deadline: int, held: bool) -> Snapshot:
         links = self.master.links or [_NO_LINK] * 5  # before open(): five silent axes
