@@ -47,10 +47,6 @@ class Observation:
     sigma: np.ndarray
     """1-sigma of z (same units)."""
 
-    @property
-    def range_mm(self) -> float:
-        return float(self.z[0])
-
 
 def error_transform(x) -> np.ndarray:
     """E (4x4) of the parameter vector x = [dx, dy, dz, pitch, yaw]."""

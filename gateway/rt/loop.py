@@ -139,8 +139,6 @@ class Snapshot:
     job: Job | None
     playback: Playback | None
     u: float
-    pending: bool
-    """A replanned plan waits to be swapped in."""
     rejoining: bool
     """A rejoin move back onto a paused path plays (no replan applies to it)."""
     held: bool
@@ -546,7 +544,6 @@ class RtLoop:
             job=self.job or self.last_job,
             playback=pb,
             u=pb.u if pb is not None else 0.0,
-            pending=self.pending is not None,
             rejoining=self.rejoin_to is not None,
             held=held,
         )

@@ -70,7 +70,7 @@ def sensor_window(base: CellConfig) -> dict:
     return {"width": w, "height": h, "cx": cam.cx - x0, "cy": cam.cy - y0}
 
 
-def sim_config(base: CellConfig, workdir: Path, seed: int) -> CellConfig:
+def sim_config(base: CellConfig, workdir: Path) -> CellConfig:
     """The base cell for a simulated-time run: a private virtual channel, the record in workdir,
     wall-clock windows opened (see the module docstring), the camera's sensor window."""
     data = base.model_dump(mode="json")
@@ -155,7 +155,7 @@ def run_sim(
     with tempfile.TemporaryDirectory(prefix="cellgate-sim-") as tmp:
         workdir = Path(tmp) if keep is None else keep
         workdir.mkdir(parents=True, exist_ok=True)
-        cfg = sim_config(base, workdir, seed)
+        cfg = sim_config(base, workdir)
         plant = CellPlant(cfg, error)
         clock = SteppedClock()
         drives = DriveSet(cfg, can.Bus(interface="virtual", channel=cfg.can.channel)).start(clock=False)
