@@ -98,12 +98,20 @@ def refusal(m: Measurement, now: float, cfg: CellConfig) -> str | None:
     return None
 
 
-def observation(m: Measurement, A_p: np.ndarray, cfg: CellConfig) -> Observation:
+def observation(
+    m: Measurement, A_p: np.ndarray, cfg: CellConfig, rate: np.ndarray | None = None
+) -> Observation:
     """The estimator's observation of `m`, given the target pose A_p (4x4, frame A) the axes had at
-    its stamp; sigma from the measurement, else the range-dependent default model."""
+    its stamp and, if known, the rate of change of the measured quantities there (per s, in z's
+    units). Its sigma: the measurement's own (else the range model default_sigma), the model floor
+    (correction.model_floor x default_sigma) and the stamp's uncertainty times the rate, in
+    quadrature."""
+    c = cfg.correction
     z = np.array([*m.position_mm, m.pitch_deg, m.yaw_deg], dtype=float)
-    sigma = m.sigma if m.sigma is not None else default_sigma(cfg.camera.distance_mm - z[0])
-    return Observation(m.stamp, A_p, z, np.asarray(sigma, dtype=float))
+    model = default_sigma(cfg.camera.distance_mm - z[0])
+    own = np.asarray(m.sigma, dtype=float) if m.sigma is not None else model
+    timing = np.abs(rate) * c.stamp_sigma_ms * 1e-3 if rate is not None else 0.0
+    return Observation(m.stamp, A_p, z, np.sqrt(own**2 + (c.model_floor * model) ** 2 + timing**2))
 
 
 def target_correction(E: np.ndarray, cfg: CellConfig) -> np.ndarray:

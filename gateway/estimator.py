@@ -63,7 +63,8 @@ def predict(x: np.ndarray, Binv_A_p: np.ndarray) -> np.ndarray:
     return np.column_stack([B_m[:, :3, 3], pitch, yaw])
 
 
-def _residual(z: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+def residual(z: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+    """predicted - z, the yaw difference wrapped to [-180, 180)."""
     r = predicted - z
     r[..., 4] = (r[..., 4] + 180.0) % 360.0 - 180.0
     return r
@@ -111,7 +112,7 @@ class NacelleEstimator:
     def nis(self, obs: Observation) -> float:
         """Normalized innovation squared of `obs` against the current estimate."""
         B = self.B_inv @ obs.A_p
-        r = _residual(obs.z, predict(self.x, B[None])[0])
+        r = residual(obs.z, predict(self.x, B[None])[0])
         H = self._jacobian(self.x, B[None])[0]
         S = H @ self.P @ H.T + np.diag(obs.sigma**2)
         return float(r @ np.linalg.solve(S, r))
@@ -137,7 +138,7 @@ class NacelleEstimator:
         reason = None
         while len(self.observations) > 1:
             B, z, sig = self._arrays()
-            r = _residual(z, predict(self.x, B)) / sig
+            r = residual(z, predict(self.x, B)) / sig
             d2 = (r**2).sum(axis=1)
             worst = int(np.argmax(d2))
             if d2[worst] <= self.gate:
@@ -158,7 +159,7 @@ class NacelleEstimator:
         w = 1.0 / sig.reshape(-1)
         prior_w = 1.0 / self.prior_sigma
         for _ in range(iterations):
-            r = (_residual(z, predict(x, B))).reshape(-1) * w
+            r = (residual(z, predict(x, B))).reshape(-1) * w
             J = self._jacobian(x, B).reshape(-1, DOF) * w[:, None]
             A = J.T @ J + np.diag(prior_w**2)
             g = J.T @ r + prior_w**2 * x
@@ -177,18 +178,20 @@ class NacelleEstimator:
         for k in range(DOF):
             e = np.zeros(DOF)
             e[k] = h
-            J[:, :, k] = _residual(predict(x - e, B), predict(x + e, B)) / (2 * h)
+            J[:, :, k] = residual(predict(x - e, B), predict(x + e, B)) / (2 * h)
         return J
 
 
 def default_sigma(range_mm: float) -> np.ndarray:
-    """1-sigma of a vision pose without its own uncertainty: a range-dependent model.
+    """1-sigma of a vision pose without its own uncertainty: a range-dependent model, in the order
+    of x: [axial x, lateral y, lateral z (mm), pitch, yaw (deg)] (the camera looks along -X_B).
 
     Measured on the project's vision bench at 0.5-2 m (about 0.02 deg tilt, 2 um lateral and 60 um
     axial at 1-2 m) and in the demo at 2.5-4 m (tracking 0.1-0.9 deg off): errors grow with the
     square of the range (the rings shrink in the image as 1/range, their edge positions keep their
     noise). Conservative on purpose: an optimistic sigma would make the outlier test refuse good
-    images and the estimate overconfident.
+    images and the estimate overconfident. A share of it (correction.model_floor) is the model
+    error floor under a pose's own sigma.
     """
     k = max(range_mm, 300.0) / 1000.0
-    return np.array([0.01 * k * k, 0.01 * k * k, 0.06 * k * k, 0.03 * k * k, 0.03 * k * k])
+    return np.array([0.06, 0.01, 0.01, 0.03, 0.03]) * k * k

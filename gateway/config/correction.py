@@ -44,6 +44,17 @@ class CorrectionConfig(Section):
         description="A measurement whose innovation has a chi-square probability below this against the "
         "estimate is an outlier and refused.",
     )
+    model_floor: Annotated[float, Field(ge=0, le=10)] = Field(
+        0.5,
+        description="Model error added in quadrature to each pose's own sigma, as a share of the range "
+        "model (gateway.estimator.default_sigma): a fit's sigma counts image noise only, not lens, target "
+        "print or renderer errors.",
+    )
+    stamp_sigma_ms: Annotated[float, Field(ge=0, le=100)] = Field(
+        1.0,
+        description="1 sigma of an image's stamp against the drives' SYNC clock, ms; times the target's "
+        "speed at the stamp, it is added to each pose's sigma.",
+    )
     min_poses: Annotated[int, Field(ge=1, le=100)] = Field(
         3, description="Agreeing measurements needed before the estimate steers the plan."
     )

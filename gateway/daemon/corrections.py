@@ -41,12 +41,15 @@ from gateway.correction import (
     refusal,
     target_correction,
 )
-from gateway.estimator import NacelleEstimator
+from gateway.estimator import DOF, NacelleEstimator, predict, residual
 from gateway.messaging import KeySpace, MessageError, decode
 from gateway.messaging.replay import ReplayGuard
 from gateway.states import LoopState as S
 from gateway.trajectory import TrajectoryError, plan_move, replan
 from gateway.trajectory.path import nacelle_transform, pose_transforms
+
+RATE_WINDOW_S = 0.01
+"""The feedback interval over which a pose's rate of change is taken (a few cycles: smooth, local)."""
 
 log = logging.getLogger(__name__)
 
@@ -105,7 +108,7 @@ class Corrector:
             why = self._implausible(m, A_p, C)
             if why is not None:
                 return self._count("rejected", why)
-            obs = observation(m, A_p, self.cfg)
+            obs = observation(m, A_p, self.cfg, self._rate_at(m.stamp, A_p))
             why = self.estimator.add(obs)
             self.loop.event(
                 "vision_pose", stamp=m.stamp, z=obs.z.tolist(), sigma=obs.sigma.tolist(), refused=why
@@ -194,6 +197,17 @@ class Corrector:
                 # moves (the approach, the final alignment's) carry no correction of their own
                 return A_p, path_C if math.isinf(plan.corridor_limit_mm) else plan.correction
         return A_p, path_C
+
+    def _rate_at(self, stamp: float, A_p: np.ndarray) -> np.ndarray | None:
+        """How fast the measured quantities [x, y, z, pitch, yaw] in B changed at `stamp` (per s),
+        from the axes' feedback RATE_WINDOW_S before it: what a stamp error costs."""
+        earlier = self.loop.actual_at(stamp - RATE_WINDOW_S)
+        if earlier is None:
+            return None
+        A_q = pose_transforms(self.gw.platform.forward(np.array(earlier)))
+        B_inv = np.linalg.inv(self.A_T_B)
+        now_z, then_z = predict(np.zeros(DOF), B_inv @ np.stack([A_p, A_q]))
+        return residual(then_z, now_z) / RATE_WINDOW_S
 
     def _implausible(self, m: Measurement, A_p: np.ndarray, C: np.ndarray) -> str | None:
         """A pose far from where the plan believed the target (a wrong detection)."""

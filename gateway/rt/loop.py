@@ -876,6 +876,7 @@ class RtLoop:
             "state": snap.state,
             "fault": snap.fault.as_dict() if snap.fault else None,
             "axes": axes,
+            "actual_stamp": snap.actual_stamp if math.isfinite(snap.actual_stamp) else None,
             # a move after the job (the final alignment) is not the job's progress
             "job": snap.job.as_dict(snap.playback if snap.job is self.job else None) if snap.job else None,
             "pose": [v if math.isfinite(v) else None for v in snap.pose],

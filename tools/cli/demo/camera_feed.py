@@ -2,10 +2,12 @@
 
     python -m cellgate.demo.camera_feed --config CFG [--yaw-error DEG] [--pitch-error DEG] [--offset MM MM MM]
 
-It follows the gateway's status (the axes' actual counts and the status stamp), turns them into the
-true target pose in the real nacelle frame (cellgate.demo.plant.CellPlant) and publishes a rendered frame
-on cell/<id>/camera/image stamped with the time those positions were read, at camera.rate_hz or
-as fast as this machine renders them, whichever is slower; each frame shows the newest status.
+It follows the gateway's status (the axes' actual counts), turns them into the true target pose in
+the real nacelle frame (cellgate.demo.plant.CellPlant) and publishes a rendered frame on
+cell/<id>/camera/image stamped with the time the drives sampled those positions (the status's
+actual_stamp, not its publication time: at 60 mm/s the few ms between them are 0.1-0.3 mm), at
+camera.rate_hz or as fast as this machine renders them, whichever is slower; each frame shows the
+newest status.
 """
 
 from __future__ import annotations
@@ -63,8 +65,10 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             fresh.clear()
             status = latest[0]
+            if status.actual_stamp is None:
+                continue
             counts = np.array([status.axes[n].actual_counts for n in AXIS_NAMES])
-            camera.publish(plant.target_in_B(plant.platform.joints.from_counts(counts)), stamp=status.stamp)
+            camera.publish(plant.target_in_B(plant.platform.joints.from_counts(counts)), stamp=status.actual_stamp)
     finally:
         camera.close()
         sub.undeclare()
