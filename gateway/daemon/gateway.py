@@ -94,6 +94,9 @@ class Gateway:
         """The vision correction policy (fed by the daemon's CorrectionWorker, or by simulated time)."""
         self.session = None
         """The daemon's Zenoh session (set by run_daemon), for commands that need measurements."""
+        self.normals = None
+        """A local gateway.align.NormalSource for `align` (a simulation's lasers); None: the laser
+        service's normals over the Zenoh session."""
 
     # -- lifecycle ---------------------------------------------------------------------------
     def configure(self) -> None:
@@ -256,10 +259,10 @@ class Gateway:
         from gateway.messaging import KeySpace
 
         self.loop.require("align", S.IDLE)
-        if self.session is None:
+        if self.normals is None and self.session is None:
             raise CommandError("align needs the daemon's Zenoh session (laser normals)")
         settings = self.cfg.laser.align
-        normals = ZenohNormals(self.session, KeySpace(self.cfg.cell_id))
+        normals = self.normals or ZenohNormals(self.session, KeySpace(self.cfg.cell_id))
         try:
             result = align(
                 self.motion,
@@ -273,7 +276,8 @@ class Gateway:
                 cancelled=self._cancel.is_set,
             )
         finally:
-            normals.close()
+            if normals is not self.normals:
+                normals.close()
         self.loop.event("align", **result.to_json())
         return result.to_json()
 

@@ -5,7 +5,8 @@ GatewayStatus (published at gateway.status_hz):
   FAULT | DISABLING;
   fault: {kind, axis, message} or null; axes: {X: AxisStatus, ...};
   actual_stamp: when the axes' actual positions were sampled (the SYNC their TPDOs answered; null
-  before the first feedback): a camera that pairs a frame with them stamps it with this; job: JobStatus or null;
+  before the first feedback): a camera that pairs a frame with them stamps it with this;
+  job: JobStatus or null;
   pose: planned target pose in A [x, y, z mm, pitch, yaw deg] (null entries before any plan);
   correction: active correction [dx, dy, dz mm, rx, ry, rz rotation vector deg];
   corrections: {applied, rejected, last_reason}; cycle: {period_ms, count, jitter_us {p50, p99, max},

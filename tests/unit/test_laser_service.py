@@ -141,3 +141,43 @@ def test_cli_simulator_publishes_raw_readings(zcfg, tmp_path):
     raws = [decode(LaserRaw, p) for p in got]
     assert all(all(v is not None and 80 < v < 160 for v in r.readings_mm) for r in raws)
     assert [r.seq for r in raws] == sorted(r.seq for r in raws)
+
+
+def test_the_service_process_serves_raw_readings_with_the_config_given_before_serve(zcfg, tmp_path):
+    """`cellgate laser --config CFG serve` as its own process, as the demo runs it: the options given
+    before the subcommand hold, and readings published on laser/raw come back as normals."""
+    import subprocess
+    import sys
+
+    import yaml
+
+    from gateway.config import DEFAULT_CONFIG
+
+    data = yaml.safe_load(DEFAULT_CONFIG.read_text())
+    data["zenoh"]["endpoint"] = zcfg.zenoh.endpoint
+    for section, key in (("trajectory", "path"), ("laser", "calibration")):
+        data[section][key] = str(DEFAULT_CONFIG.parent / data[section][key])
+    cfg_file = tmp_path / "cell.yaml"
+    cfg_file.write_text(yaml.safe_dump(data))
+    keys = KeySpace(zcfg.cell_id)
+    sim = SimulatedSensors.from_config(zcfg.laser)
+    rot, t = facing_pose(zcfg.laser.standoff_mm, 1.5, 30.0)
+    plate = Surface.plate(rotation=rot, translation=t)
+    argv = [sys.executable, "-m", "cellgate.main", "laser", "--config", str(cfg_file), "serve"]
+    argv += ["--duration", "30"]
+    with open_session(zcfg, hub=True) as hub:
+        got, done, _sub = _collect(hub, keys.laser_normal, 2)
+        proc = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True)
+        try:
+            pub = hub.declare_publisher(keys.laser_raw)
+            deadline, seq = time.time() + 25.0, 0
+            while not done.is_set() and time.time() < deadline and proc.poll() is None:
+                pub.put(encode(raw_message(sim.read(plate), 2000.0 + seq, seq)))
+                seq += 1
+                done.wait(0.1)
+        finally:
+            proc.terminate()
+            _out, err = proc.communicate(10.0)
+    assert done.is_set(), f"no normals from the service process: {err}"
+    m = decode(LaserNormal, got[-1])
+    assert m.valid and m.tilt_deg == pytest.approx(1.5, abs=0.05) and m.stamp >= 2000.0

@@ -25,6 +25,7 @@ def test_the_closed_loop_lands_over_five_errors_and_a_run_repeats_exactly(capsys
     assert out["completed"] == 5 and out["limit_violations"] == 0
     assert out["final_position_error_mm"]["max"] <= 0.5, out["final_position_error_mm"]
     assert out["final_angle_error_deg"]["max"] <= 0.05, out["final_angle_error_deg"]
+    assert out["drilling_normal_error_deg"]["max"] <= 0.05, out["drilling_normal_error_deg"]
     # the first trial again, with its error and seed: the same outcome to the last digit
     first = out["runs"][0]
     e = first["error"]

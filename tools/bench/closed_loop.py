@@ -4,9 +4,11 @@
 
 Each trial draws a nacelle calibration error (yaw within +-0.5 deg, pitch within +-0.3 deg, an
 offset within +-5 mm on each axis of frame B), runs the standard path with online correction and
-the final alignment, and measures the final error against the true nacelle. Prints one JSON
-object: every trial's error and outcome, p50/p95/max of the final position and angle errors,
-corrections applied and refusals by reason, limit violations, wall time per trial.
+the final alignment, then the drilling step (`align` on the laser normals), and measures the final
+error against the true nacelle and the tool's angle to the skin's true normal. Prints one JSON
+object: every trial's error and outcome, p50/p95/max of the final position and angle errors and of
+the drilling normal error, corrections applied and refusals by reason, limit violations, wall time
+per trial.
 """
 
 from __future__ import annotations
@@ -15,6 +17,9 @@ import argparse
 import json
 import sys
 from collections import Counter
+
+if not __package__:  # run as a script: this directory off sys.path before the packages load
+    import _isolate  # noqa: F401
 
 import numpy as np
 
@@ -53,6 +58,7 @@ def main(argv: list[str] | None = None) -> int:
                 "final_angle_error_deg": run["final_angle_error_deg"],
                 "corrections": run["corrections"],
                 "final_alignment": run["final_alignment"],
+                "drilling": run["drilling"],
                 "limit_violations": run["limit_violations"],
                 "job": run["job"],
                 "fault": run["fault"],
@@ -77,6 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         "seed": args.seed,
         "final_position_error_mm": stats(mm),
         "final_angle_error_deg": stats(deg),
+        "drilling_normal_error_deg": stats(np.array([_normal_error(t) for t in trials])),
         "corrections_applied": int(sum(t["corrections"] for t in trials)),
         "refused_by_reason": dict(refused),
         "limit_violations": int(sum(t["limit_violations"] for t in trials)),
@@ -86,6 +93,12 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(json.dumps(out))
     return 0 if out["completed"] == args.trials else 1
+
+
+def _normal_error(trial: dict) -> float:
+    """The drilling step's tool-to-normal angle after `align`, inf where it did not run."""
+    drilling = trial["drilling"]
+    return drilling["normal_error_deg"] if drilling else float("inf")
 
 
 if __name__ == "__main__":

@@ -21,29 +21,23 @@ error (+-0.02% FSO, uncorrected) added to the readings.
 
 from __future__ import annotations
 
-import os
-import sys
+import argparse
+import itertools
+import json
+import time
 
-# Run as a script, this file's directory comes first on sys.path and its sibling vision.py would
-# shadow the `vision` package.
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
+import _isolate  # noqa: F401  (first: this directory off sys.path)
+import numpy as np
+from scipy.spatial.transform import Rotation
 
-import argparse  # noqa: E402
-import itertools  # noqa: E402
-import json  # noqa: E402
-import time  # noqa: E402
-
-import numpy as np  # noqa: E402
-from scipy.spatial.transform import Rotation  # noqa: E402
-
-from gateway.config import load_config  # noqa: E402
-from gateway.config.laser import CalibrationLimitsConfig, PanelConfig  # noqa: E402
-from vision.laser.calibration import CalibrationRefused, calibrate  # noqa: E402
-from vision.laser.normal import METHODS, NormalEstimator  # noqa: E402
-from vision.laser.planner import plan_poses  # noqa: E402
-from vision.laser.sensors import SensorArray, SimulatedSensors  # noqa: E402
-from vision.laser.sim import simulate_planes  # noqa: E402
-from vision.laser.surfaces import Surface, facing_pose  # noqa: E402
+from gateway.config import load_config
+from gateway.config.laser import CalibrationLimitsConfig, PanelConfig
+from vision.laser.calibration import CalibrationRefused, calibrate
+from vision.laser.normal import METHODS, NormalEstimator
+from vision.laser.planner import plan_poses
+from vision.laser.sensors import SensorArray, SimulatedSensors
+from vision.laser.sim import simulate_planes
+from vision.laser.surfaces import Surface, facing_pose
 
 POSES = (6, 12, 30, 60)
 RADII = (None, 2000.0, 500.0, 200.0)

@@ -26,6 +26,15 @@ def add_config(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def inherit(child: argparse.ArgumentParser, *dests: str) -> None:
+    """Options that a command and its subcommand both take: given before the subcommand
+    (`cellgate laser --config CFG serve`), they keep their value (argparse would let the
+    subcommand's default overwrite it)."""
+    for action in child._actions:  # set_defaults would put SUPPRESS itself into the namespace
+        if action.dest in dests:
+            action.default = argparse.SUPPRESS
+
+
 def add_json(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 

@@ -110,8 +110,10 @@ class LaserService:
                     pub.put(encode(msg))
 
             if source is None:
-                session.declare_subscriber(self.keys.laser_raw, on_raw)
+                # held until the end: a dropped zenoh subscriber is undeclared
+                sub = session.declare_subscriber(self.keys.laser_raw, on_raw)
                 stop.wait()
+                sub.undeclare()
                 return
             raw_pub = session.declare_publisher(self.keys.laser_raw)
             seq = 0

@@ -139,6 +139,10 @@ def _text(out: dict, error) -> str:
     ]
     if any(out[k].get("final_alignment") for k in runs):
         rows.insert(3, ("final alignment", "", *(_final(out[k].get("final_alignment")) for k in runs)))
+    if any(out[k].get("drilling") for k in runs):
+        rows.insert(
+            4, ("drilling: tool off normal", "deg", *(_drilling(out[k].get("drilling")) for k in runs))
+        )
     head = (
         f"nacelle calibration error: yaw {error.yaw_deg} deg, pitch {error.pitch_deg} deg, "
         f"offset {list(error.offset_mm)} mm; paused: {str(out['paused']).lower()}"
@@ -150,3 +154,9 @@ def _final(final: dict | None) -> str:
     if not final:
         return "-"
     return f"{final['state']}, {final['moves']} move(s), {final['seconds']:.1f} s"
+
+
+def _drilling(drilling: dict | None) -> str:
+    if not drilling:
+        return "-"
+    return f"{drilling['normal_error_deg']:.4f} ({drilling['steps']} step(s))"

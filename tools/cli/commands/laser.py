@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..common import CliError, add_config, add_json, config_of, emit, finite_float, table
+from ..common import CliError, add_config, add_json, config_of, emit, finite_float, inherit, table
 
 SURFACES = ("plate", "sphere", "cylinder")
 
@@ -30,6 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     serve = tools.add_parser("serve", help="run the laser normal service (same as the bare form)")
     _service_options(serve)
+    inherit(serve, "config", "calibration", "method", "simulate", "duration")
     serve.set_defaults(func=run_service)
 
     cal = tools.add_parser(

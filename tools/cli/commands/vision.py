@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..common import CliError, add_config, add_json, config_of, emit, finite_float, table
+from ..common import CliError, add_config, add_json, config_of, emit, finite_float, inherit, table
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,6 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     serve = vsub.add_parser("serve", help="the camera pose service (same as no subcommand)")
     add_config(serve)
     _add_service_options(serve)
+    inherit(serve, "config", "source", "log_level")
     serve.set_defaults(func=run_serve)
 
     m = vsub.add_parser(

@@ -68,7 +68,9 @@ def main(argv: list[str] | None = None) -> int:
             if status.actual_stamp is None:
                 continue
             counts = np.array([status.axes[n].actual_counts for n in AXIS_NAMES])
-            camera.publish(plant.target_in_B(plant.platform.joints.from_counts(counts)), stamp=status.actual_stamp)
+            camera.publish(
+                plant.target_in_B(plant.platform.joints.from_counts(counts)), stamp=status.actual_stamp
+            )
     finally:
         camera.close()
         sub.undeclare()

@@ -124,9 +124,12 @@ def run_once(
                 log(f"{'corrected' if corrected else 'uncorrected'} run: job started")
                 started = client.command("start")
                 status = _wait_job(client, started["job"], timeout_s, log)
+                plant = CellPlant(cfg, error)
+                drilling = None
+                if corrected and status.job.state == "completed":
+                    drilling = _drill(client, plant)
             counts = np.array([status.axes[n].actual_counts for n in AXIS_NAMES])
-            q_end = JointSpace(cfg.axes).from_counts(counts)
-            distance, angle = CellPlant(cfg, error).error_to(q_end, load_path(cfg)[-1])
+            distance, angle = plant.error_to(plant.platform.joints.from_counts(counts), load_path(cfg)[-1])
             corrections = int(status.corrections.get("applied", 0))
             final = status.corrections.get("final")
         finally:
@@ -138,10 +141,35 @@ def run_once(
             "final_angle_error_deg": angle,
             "corrections": corrections,
             "final_alignment": final,
+            "drilling": drilling,
             "job": status.job.state if status.job else None,
             "fault": status.fault.message if status.fault else None,
             **record_figures(cfg, header, cycles, events),
         }
+
+
+def _drill(client: DaemonClient, plant: CellPlant) -> dict:
+    """The drilling step through the daemon: `align` over Zenoh, then the true normal error."""
+    wall0 = time.monotonic()
+    try:
+        result = client.command("align", timeout=120.0)
+    except DaemonError as exc:
+        result = {"converged": False, "reason": str(exc), "steps": []}
+    after = client.next_status()
+    q = plant.platform.joints.from_counts(np.array([after.axes[n].actual_counts for n in AXIS_NAMES]))
+    return drilling_figures(plant, result, q, time.monotonic() - wall0)
+
+
+def drilling_figures(plant: CellPlant, result: dict, q, seconds: float) -> dict:
+    """The drilling step's outcome: the daemon's `align` result and the true normal error after it."""
+    return {
+        "converged": bool(result.get("converged")),
+        "steps": len(result.get("steps", [])),
+        "measured_tilt_deg": result.get("tilt_deg"),
+        "normal_error_deg": plant.normal_error(plant.drilling_panel(), q),
+        "seconds": seconds,
+        "reason": result.get("reason"),
+    }
 
 
 def record_figures(cfg: CellConfig, header: dict, cycles: np.ndarray, events: list[dict]) -> dict:
@@ -218,12 +246,16 @@ def _wait_ready(client: DaemonClient, daemon: subprocess.Popen) -> object:
 
 
 def _start_vision(cfg_path: Path, error: CalibrationError, workdir: Path) -> list[subprocess.Popen]:
+    """The camera and the lasers with their services."""
     err = ["--yaw-error", str(error.yaw_deg), "--pitch-error", str(error.pitch_deg), "--offset"]
     err += [str(v) for v in error.offset_mm]
+    cfg = ["--config", str(cfg_path)]
     # Below the gateway's priority, as on a cell PC where the motion loop comes first.
     return [
-        _spawn(workdir, "vision", ["cellgate.main", "vision", "--config", str(cfg_path)], nice=10),
-        _spawn(workdir, "camera", ["cellgate.demo.camera_feed", "--config", str(cfg_path), *err], nice=10),
+        _spawn(workdir, "vision", ["cellgate.main", "vision", *cfg], nice=10),
+        _spawn(workdir, "camera", ["cellgate.demo.camera_feed", *cfg, *err], nice=10),
+        _spawn(workdir, "laser", ["cellgate.main", "laser", *cfg, "serve"], nice=5),
+        _spawn(workdir, "lasers", ["cellgate.demo.laser_feed", *cfg, *err], nice=5),
     ]
 
 
@@ -256,7 +288,7 @@ def _final_done(status) -> bool:
 
 def _wait_job(client: DaemonClient, job_id: int, timeout_s: float, log) -> object:
     deadline = time.monotonic() + timeout_s
-    last = -1.0
+    progress = ProgressLine(log)
     while time.monotonic() < deadline:
         status = client.next_status(timeout=5.0)
         job = status.job
@@ -266,9 +298,20 @@ def _wait_job(client: DaemonClient, job_id: int, timeout_s: float, log) -> objec
             return status
         if job.state == "completed" and status.state == "IDLE" and _final_done(status):
             return status
-        progress = job.progress or 0.0
-        if progress - last >= 0.1:
-            last = progress
-            applied = status.corrections.get("applied", 0)
-            log(f"  phase {job.phase + 1}/{job.phases} {100 * progress:5.1f}%  corrections {applied}")
+        done = 1.0 if job.state == "completed" else 0.0  # a move after the job carries no job progress
+        progress.show(job.phase, job.phases, job.progress or done, status.corrections.get("applied", 0))
     raise DaemonError(f"job {job_id} did not end within {timeout_s:g} s")
+
+
+class ProgressLine:
+    """The demo's progress lines: one per tenth of each phase, and one whenever a correction is applied."""
+
+    def __init__(self, log):
+        self.log = log
+        self.shown: tuple | None = None
+
+    def show(self, phase: int, phases: int, progress: float, applied: int) -> None:
+        step = (phase, int(10 * progress), applied)
+        if step != self.shown:
+            self.shown = step
+            self.log(f"  phase {phase + 1}/{phases} {100 * progress:5.1f}%  corrections {applied}")

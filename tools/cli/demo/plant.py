@@ -14,9 +14,22 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from gateway.align import ToolFrame
 from gateway.config import CellConfig
 from gateway.kinematics import PosePlatform
-from gateway.trajectory.path import homogeneous, nacelle_transform, path_transforms, pose_transforms
+from gateway.trajectory.path import (
+    homogeneous,
+    load_path,
+    nacelle_transform,
+    path_transforms,
+    pose_transforms,
+)
+from vision.laser.surfaces import Surface
+
+DRILL_TILT_DEG = (0.8, -0.6)
+"""The engine's skin at the drilling point is not square to the tool once the engine is installed:
+its normal is turned this much about Y_A and Z_A (deg) from the tool axis. The drilling step
+(`cellgate align`) takes it out."""
 
 
 @dataclass(frozen=True)
@@ -40,6 +53,7 @@ class CellPlant:
     """Ground truth of the simulated cell for a given calibration error."""
 
     def __init__(self, cfg: CellConfig, error: CalibrationError | None = None):
+        self.cfg = cfg
         self.platform = PosePlatform.from_config(cfg)
         self.error = error or CalibrationError()
         self.A_T_Btrue = nacelle_transform(cfg) @ self.error.transform()
@@ -61,6 +75,27 @@ class CellPlant:
         distance = float(np.linalg.norm(T[:3, 3] - G[:3, 3]))
         cos = float(np.clip(T[:3, 0] @ G[:3, 0], -1.0, 1.0))
         return distance, float(np.degrees(np.arccos(cos)))
+
+    def drilling_panel(self) -> Surface:
+        """The skin at the drilling point, a plate in the target frame (it rides on the platform):
+        where the tool axis meets it at laser.standoff_mm once the engine is installed on the true
+        nacelle (the path's end), its normal DRILL_TILT_DEG off the tool axis there."""
+        tool = ToolFrame.from_config(self.cfg.laser)
+        spot = tool.position + tool.rotation.apply([0.0, 0.0, self.cfg.laser.standoff_mm])
+        # local +Z of a Surface faces the tool: the tool's -Z, turned by the skin's tilt
+        toward_tool = tool.rotation * Rotation.from_euler("x", 180.0, degrees=True)
+        in_A = Rotation.from_euler("yz", DRILL_TILT_DEG, degrees=True) * toward_tool
+        T = self.A_T_Btrue @ path_transforms(np.atleast_2d(load_path(self.cfg)[-1]))[0]
+        r_p = Rotation.from_matrix(T[:3, :3])
+        return Surface.plate(rotation=r_p.inv() * in_A, translation=r_p.inv().apply(spot - T[:3, 3]))
+
+    def normal_error(self, panel: Surface, q) -> float:
+        """Angle (deg) between the tool axis and the panel's normal for axes q: what drilling would be off."""
+        tool = ToolFrame.from_config(self.cfg.laser)
+        r_p = Rotation.from_matrix(pose_transforms(self.platform.forward(np.asarray(q, dtype=float)))[:3, :3])
+        normal = (r_p * panel.rotation).apply([0.0, 0.0, 1.0])
+        axis = tool.rotation.apply([0.0, 0.0, -1.0])
+        return float(np.degrees(np.arccos(np.clip(normal @ axis, -1.0, 1.0))))
 
     def _target_transform(self, q) -> np.ndarray:
         """The real target frame in the real nacelle frame (4x4) for axes q."""

@@ -35,17 +35,23 @@ import numpy as np
 import yaml
 
 from drives.driveset import DriveSet
+from gateway.align import ToolFrame
 from gateway.config import AXIS_NAMES, CellConfig, load_config
 from gateway.daemon import Gateway
-from gateway.messaging.gateway import StartRequest
+from gateway.errors import CellgateError
+from gateway.messaging.gateway import AlignRequest, StartRequest
 from gateway.messaging.vision import CameraFrame
 from gateway.record import STATES, read_record
 from gateway.rt.clock import SteppedClock
 from gateway.trajectory.path import load_path
+from vision.laser.calibration import load_calibration
+from vision.laser.normal import NormalEstimator
+from vision.laser.sensors import SimulatedSensors
+from vision.laser.sim import PanelLaser
 from vision.render import Effects, render_frame
 from vision.service import VisionService
 
-from .cell import record_figures
+from .cell import ProgressLine, drilling_figures, record_figures
 from .plant import CalibrationError, CellPlant
 
 VISION_LATENCY_S = {"ellipse": 0.10, "lowrank": 0.10, "track": 0.012, "none": 0.012}
@@ -163,6 +169,7 @@ def run_sim(
         gw.loop.feedback_wait_s = 5.0  # the drives answer every SYNC before the loop goes on
         camera = SimCamera(cfg, gw, clock, plant, seed, corrected)
         clock.on_tick = camera.on_tick
+        gw.normals = _lasers(cfg, gw, plant)
         wall0 = time.monotonic()
         try:
             gw.configure()
@@ -171,6 +178,15 @@ def run_sim(
             kind = "corrected" if corrected else "uncorrected"
             log(f"{kind} run (simulated time): job {started['job']} started")
             status = _wait_end(gw, cfg, timeout_s, log)
+            drilling = None
+            if corrected and status["job"] and status["job"]["state"] == "completed":
+                sim0 = clock.stamp()
+                try:
+                    result = gw.command("align", AlignRequest())
+                except CellgateError as exc:
+                    result = {"converged": False, "reason": str(exc), "steps": []}
+                q = plant.platform.joints.from_counts(np.array(gw.loop.snapshot_now.actual))
+                drilling = drilling_figures(plant, result, q, clock.stamp() - sim0)
         finally:
             gw.close()
             drives.stop()
@@ -193,6 +209,7 @@ def run_sim(
             "poses_fused": int(c.get("fused", 0)),
             "refused_by_reason": c.get("by_reason", {}),
             "final_alignment": c.get("final"),
+            "drilling": drilling,
             "estimate": c.get("estimate"),
             "job": job["state"] if job else None,
             "fault": status["fault"]["message"] if status["fault"] else None,
@@ -203,13 +220,27 @@ def run_sim(
         }
 
 
+def _lasers(cfg: CellConfig, gw: Gateway, plant: CellPlant) -> PanelLaser:
+    """The tool's lasers on the skin at the drilling point, at the axes' actual positions, with the
+    laser service's estimator and calibration: the `align` command's normals in simulated time."""
+    tool = ToolFrame.from_config(cfg.laser)
+    estimator = NormalEstimator.from_config(cfg.laser, load_calibration(cfg.resolve(cfg.laser.calibration)))
+
+    def pose_now() -> np.ndarray:
+        counts = np.array(gw.loop.snapshot_now.actual)
+        return plant.platform.forward(plant.platform.joints.from_counts(counts))
+
+    sensors = SimulatedSensors.from_config(cfg.laser)
+    return PanelLaser(sensors, estimator, plant.drilling_panel(), tool.rotation, tool.position, pose_now)
+
+
 def _wait_end(gw: Gateway, cfg: CellConfig, timeout_s: float, log) -> dict:
     """Wait (wall clock) until the job and its final alignment have ended; the last status.
 
     It polls the loop's snapshot, not the full status (whose cycle statistics would take the CPU
     from the simulation)."""
     deadline = time.monotonic() + timeout_s
-    shown = None
+    line = ProgressLine(log)
     while time.monotonic() < deadline:
         snap, corrections = gw.loop.snapshot_now, gw.corrector.status()
         if _ended(snap, corrections, cfg):
@@ -218,11 +249,7 @@ def _wait_end(gw: Gateway, cfg: CellConfig, timeout_s: float, log) -> dict:
         if job is not None:
             pb = snap.playback
             progress = pb.progress if pb is not None and snap.job is gw.loop.job else 1.0
-            step = (job.phase, int(10 * progress))
-            if step != shown:
-                shown = step
-                applied = corrections["applied"]
-                log(f"  phase {job.phase + 1}/{len(job.plans)} {100 * progress:5.1f}%  corrections {applied}")
+            line.show(job.phase, len(job.plans), progress, corrections["applied"])
         time.sleep(0.2)
     raise TimeoutError(f"the simulated job did not end within {timeout_s:g} s of wall time")
 
