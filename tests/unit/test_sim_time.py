@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow
 
 
 def test_the_closed_loop_lands_over_five_errors_and_a_run_repeats_exactly(capsys):
-    assert closed_loop.main(["--trials", "5", "--seed", "7"]) == 0
+    assert closed_loop.main(["--trials", "5", "--seed", "7", "--jobs", "2"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["completed"] == 5 and out["limit_violations"] == 0
     assert out["final_position_error_mm"]["max"] <= 0.5, out["final_position_error_mm"]

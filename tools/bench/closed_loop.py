@@ -1,6 +1,6 @@
 """Accuracy of the closed loop over many runs, in simulated time (`cellgate demo --sim-time`).
 
-    python tools/bench/closed_loop.py [--trials N] [--seed S]
+    python tools/bench/closed_loop.py [--trials N] [--seed S] [--jobs J]
 
 Each trial draws a nacelle calibration error (yaw within +-0.5 deg, pitch within +-0.3 deg, an
 offset within +-5 mm on each axis of frame B), runs the standard path with online correction and
@@ -15,8 +15,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import sys
 from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import nullcontext
 
 if not __package__:  # run as a script: this directory off sys.path before the packages load
     import _isolate  # noqa: F401
@@ -32,45 +35,35 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=50)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--jobs", type=int, default=1, help="trials run side by side, one process each")
     ap.add_argument("--config", help="cell config (default: the embedded default cell)")
     args = ap.parse_args(argv)
-    if args.trials < 1:
-        ap.error("--trials must be at least 1")
-    cfg = load_config(args.config)
+    if args.trials < 1 or args.jobs < 1:
+        ap.error("--trials and --jobs must be at least 1")
     rng = np.random.default_rng(args.seed)
-    trials, refused = [], Counter()
-    for k in range(args.trials):
-        error = CalibrationError(
+    errors = [
+        CalibrationError(
             float(rng.uniform(-0.5, 0.5)),
             float(rng.uniform(-0.3, 0.3)),
             tuple(rng.uniform(-5, 5, 3).tolist()),
         )
-        run = run_sim(cfg, error, corrected=True, seed=args.seed + k, log=lambda _m: None)
-        refused.update(run["refused_by_reason"])
-        trials.append(
-            {
-                "error": {
-                    "yaw_deg": error.yaw_deg,
-                    "pitch_deg": error.pitch_deg,
-                    "offset_mm": list(error.offset_mm),
-                },
-                "final_position_error_mm": run["final_position_error_mm"],
-                "final_angle_error_deg": run["final_angle_error_deg"],
-                "corrections": run["corrections"],
-                "final_alignment": run["final_alignment"],
-                "drilling": run["drilling"],
-                "limit_violations": run["limit_violations"],
-                "job": run["job"],
-                "fault": run["fault"],
-                "wall_s": run["wall_s"],
-                "simulated_s": run["simulated_s"],
-            }
-        )
-        print(
-            f"trial {k + 1}/{args.trials}: {run['final_position_error_mm']:.4f} mm "
-            f"{run['final_angle_error_deg']:.5f} deg, {run['wall_s']:.1f} s",
-            file=sys.stderr,
-        )
+        for _ in range(args.trials)
+    ]
+    work = [(args.config, error, args.seed + k) for k, error in enumerate(errors)]
+    trials, refused = [], Counter()
+    # Each trial is deterministic for its error and seed, so side by side they give the same results
+    # (spawned: a fork of a process with threads, as a test runner has, can deadlock).
+    spawn = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(args.jobs, mp_context=spawn) if args.jobs > 1 else nullcontext() as pool:
+        results = (pool.map if pool else map)(_trial, *zip(*work))
+        for k, (trial, reasons) in enumerate(results):
+            refused.update(reasons)
+            trials.append(trial)
+            print(
+                f"trial {k + 1}/{args.trials}: {trial['final_position_error_mm']:.4f} mm "
+                f"{trial['final_angle_error_deg']:.5f} deg, {trial['wall_s']:.1f} s",
+                file=sys.stderr,
+            )
     mm = np.array([t["final_position_error_mm"] for t in trials])
     deg = np.array([t["final_angle_error_deg"] for t in trials])
 
@@ -93,6 +86,15 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(json.dumps(out))
     return 0 if out["completed"] == args.trials else 1
+
+
+def _trial(config: str | None, error: CalibrationError, seed: int) -> tuple[dict, dict]:
+    """One trial: its figures and its refusals by reason."""
+    run = run_sim(load_config(config), error, corrected=True, seed=seed, log=lambda _m: None)
+    keys = ("final_position_error_mm", "final_angle_error_deg", "corrections", "final_alignment", "drilling")
+    keys += ("limit_violations", "job", "fault", "wall_s", "simulated_s")
+    error_of = {"yaw_deg": error.yaw_deg, "pitch_deg": error.pitch_deg, "offset_mm": list(error.offset_mm)}
+    return {"error": error_of, **{k: run[k] for k in keys}}, run["refused_by_reason"]
 
 
 def _normal_error(trial: dict) -> float:
