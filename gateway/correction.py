@@ -33,7 +33,7 @@ from scipy.spatial.transform import Rotation
 
 from gateway.config import CellConfig
 from gateway.config.correction import CorrectionConfig
-from gateway.estimator import Observation, default_sigma
+from gateway.estimator import Observation, default_sigma, error_params
 from gateway.trajectory import Plan
 from gateway.trajectory.path import homogeneous, nacelle_transform, pose_transforms
 
@@ -119,6 +119,21 @@ def target_correction(E: np.ndarray, cfg: CellConfig) -> np.ndarray:
     true one A_T_B E: C A_T_B = A_T_B E (it is what plan.correction should become)."""
     A_T_B = nacelle_transform(cfg)
     return A_T_B @ E @ np.linalg.inv(A_T_B)
+
+
+def insignificance(x: np.ndarray, sigma: np.ndarray, applied: np.ndarray, cfg: CellConfig) -> str | None:
+    """Why an estimate x (1-sigma `sigma`) is no reason to steer a plan that carries the correction
+    `applied` (4x4, frame A): it lies within correction.significance sigmas of it in every
+    parameter, so a step would chase noise; None when it is news."""
+    A_T_B = nacelle_transform(cfg)
+    carried = error_params(np.linalg.inv(A_T_B) @ applied @ A_T_B)
+    z = float(np.max(np.abs(np.asarray(x) - carried) / np.asarray(sigma)))
+    if z < cfg.correction.significance:
+        return (
+            f"not significant: the estimate lies {z:.1f} sigma from the applied correction "
+            f"(< significance = {cfg.correction.significance:g})"
+        )
+    return None
 
 
 def next_correction(C: np.ndarray, plan: Plan, index: int, cfg: CellConfig) -> tuple[np.ndarray | None, str]:

@@ -54,6 +54,12 @@ def error_transform(x) -> np.ndarray:
     return homogeneous(rot, x[:3])
 
 
+def error_params(E: np.ndarray) -> np.ndarray:
+    """x of E (the inverse of error_transform; a roll, which an E of x never has, is dropped)."""
+    yaw, pitch, _roll = Rotation.from_matrix(E[:3, :3]).as_euler("ZYX", degrees=True)
+    return np.array([*E[:3, 3], pitch, yaw])
+
+
 def predict(x: np.ndarray, Binv_A_p: np.ndarray) -> np.ndarray:
     """Predicted measurements (N, 5) for parameters x of poses B_cal = A_T_B^-1 A_p (N, 4, 4)."""
     B_m = np.linalg.inv(error_transform(x)) @ Binv_A_p

@@ -16,6 +16,11 @@ class CorrectionConfig(Section):
         0.05, description="A correction goes out when the estimate would move the path's end this far, mm."
     )
     threshold_deg: PositiveFloat = Field(0.005, description="... or turn the path's end by this much, deg.")
+    significance: Annotated[float, Field(ge=0, le=10)] = Field(
+        3.0,
+        description="... and only when the estimate lies this many of its sigmas away from the correction "
+        "already applied in some parameter: no steering on noise (0: off).",
+    )
     max_step_mm: PositiveFloat = Field(
         5.0, description="Largest correction step (about the current target), mm."
     )

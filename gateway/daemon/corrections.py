@@ -36,6 +36,7 @@ from scipy.spatial.transform import Rotation
 
 from gateway.correction import (
     Measurement,
+    insignificance,
     next_correction,
     observation,
     refusal,
@@ -239,6 +240,10 @@ class Corrector:
         if not est.trusted or not streaming:
             return
         plan = pb.plan
+        why = insignificance(est.x, est.sigma, plan.correction, self.cfg)
+        if why is not None:
+            self.last_reason = why
+            return
         index = min(int(snap.u + self.lead_s / plan.dt) + 1, len(plan) - 1)
         nT, why = next_correction(target_correction(est.transform(), self.cfg), plan, index, self.cfg)
         if nT is None:

@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from gateway.correction import (
     Measurement,
+    insignificance,
     next_correction,
     observation,
     refusal,
@@ -21,7 +22,7 @@ from gateway.correction import (
     step_size,
     target_correction,
 )
-from gateway.estimator import NacelleEstimator
+from gateway.estimator import NacelleEstimator, Observation, error_transform, predict
 from gateway.trajectory import plan_path, replan
 from gateway.trajectory.check import differences
 from gateway.trajectory.path import homogeneous, nacelle_transform, pose_transforms
@@ -75,6 +76,28 @@ def test_no_step_while_the_estimate_agrees_with_the_plan(plan, cfg):
     """With no calibration error and an estimate that has not moved, the loop does not hunt."""
     nT, why = next_correction(target_correction(np.eye(4), cfg), plan, 100, cfg)
     assert nT is None and why.startswith("below threshold")
+
+
+def test_an_estimate_of_noise_alone_never_steers(plan, cfg):
+    """No calibration error, noisy poses: the estimate wanders within its sigma and no step goes
+    out (it would pass the size threshold: at 4 m the noise moves the path's end by tenths of a mm)."""
+    rng = np.random.default_rng(5)
+    A_T_B = nacelle_transform(cfg)
+    est = NacelleEstimator.for_config(A_T_B, cfg.correction)
+    sigma = np.array([0.2, 0.05, 0.05, 0.1, 0.1])
+    steered = 0
+    for k in range(0, len(plan), len(plan) // 100):
+        A_p = pose_transforms(plan.pose[k])
+        z = predict(np.zeros(5), np.linalg.inv(A_T_B) @ A_p[None])[0] + rng.normal(size=5) * sigma
+        est.add(Observation(float(k), A_p, z, sigma))
+        if est.trusted and insignificance(est.x, est.sigma, np.eye(4), cfg) is None:
+            steered += 1
+    assert steered == 0
+    # a real error is news at once
+    x = np.array([0.0, 2.0, 2.0, 0.2, 0.3])
+    assert insignificance(x, est.sigma, np.eye(4), cfg) is None
+    applied = target_correction(error_transform(x), cfg)
+    assert insignificance(x, est.sigma, applied, cfg).startswith("not significant")
 
 
 @pytest.mark.parametrize(

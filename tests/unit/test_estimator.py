@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gateway.config import load_config
-from gateway.estimator import NacelleEstimator, Observation, error_transform, predict
+from gateway.estimator import NacelleEstimator, Observation, error_params, error_transform, predict
 from gateway.trajectory import plan_path
 from gateway.trajectory.path import nacelle_transform, pose_transforms
 
@@ -105,3 +105,10 @@ def test_prediction_of_the_identity_error_is_the_calibrated_pose(offset, pitch, 
     x = np.array([*offset, pitch, yaw])
     moved = np.linalg.inv(error_transform(x)) @ B
     assert np.allclose(predict(x, B)[0, :3], moved[0, :3, 3])
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.floats(-50, 50), min_size=3, max_size=3), st.floats(-5, 5), st.floats(-170, 170))
+def test_error_params_inverts_error_transform(offset, pitch, yaw):
+    x = np.array([*offset, pitch, yaw])
+    assert np.allclose(error_params(error_transform(x)), x, atol=1e-9)
