@@ -21,7 +21,8 @@ from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import nullcontext
 
-if not __package__:  # run as a script: this directory off sys.path before the packages load
+# Run as a script: its directory off sys.path (the spawned trial processes inherit that sys.path).
+if __name__ == "__main__" and not __package__:
     import _isolate  # noqa: F401
 
 import numpy as np
