@@ -233,6 +233,7 @@ def _stop(proc: subprocess.Popen) -> None:
 
 def _wait_ready(client: DaemonClient, daemon: subprocess.Popen) -> object:
     deadline = time.monotonic() + 60.0
+    status = None
     while time.monotonic() < deadline:
         if daemon.poll() is not None:
             raise DaemonError(f"the gateway daemon exited ({daemon.returncode}) before it was ready")
@@ -242,7 +243,12 @@ def _wait_ready(client: DaemonClient, daemon: subprocess.Popen) -> object:
             continue
         if status.state == "IDLE":
             return status
-    raise DaemonError("the gateway daemon did not reach IDLE within 60 s")
+        if status.state == "FAULT":
+            break
+    seen = "no status published" if status is None else f"state {status.state}"
+    if status is not None and status.fault is not None:
+        seen += f": {status.fault.message}"
+    raise DaemonError(f"the gateway daemon did not become ready (IDLE) within 60 s ({seen})")
 
 
 def _start_vision(cfg_path: Path, error: CalibrationError, workdir: Path) -> list[subprocess.Popen]:
