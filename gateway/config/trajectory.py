@@ -10,6 +10,11 @@ from .base import PositiveFloat, Section
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Fraction = Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)]
+STOP_SHARE = 0.85
+"""The share of each axis's amax any plan may use, so that a controlled stop begun in any cycle stays
+within amax: the stop's raised-cosine rate ramp (gateway.rt.motion.stop_cycles) adds up to
+amax/2 sin(theta) to the plan's own acceleration, which decays with the rate squared; with the plan
+at 0.85 amax the sum peaks at 0.99 amax (at 1.0 it would be 1.12)."""
 
 
 class NacelleConfig(Section):
@@ -34,8 +39,10 @@ class TrajectoryConfig(Section):
         description="Share (0, 1] of each axis's vmax the offline plan may use; the rest is the authority "
         "kept for blending in online corrections.",
     )
-    acceleration_fraction: Fraction = Field(
-        0.85, description="Share (0, 1] of each axis's amax the offline plan may use."
+    acceleration_fraction: Annotated[float, Field(gt=0, le=STOP_SHARE, allow_inf_nan=False)] = Field(
+        0.85,
+        description="Share (0, 0.85] of each axis's amax the offline plan may use (at most 0.85: a "
+        "controlled stop begun in any cycle then stays within amax).",
     )
     jerk_fraction: Fraction = Field(
         0.85, description="Share (0, 1] of each axis's jmax the offline plan may use."

@@ -91,7 +91,10 @@ class Playback:
 
 
 def stop_cycles(velocity_per_cycle: list[float], amax: list[float], cycle_s: float, fixed_s: float) -> int:
-    """Cycles of a raised-cosine stop: fixed_s if set, else max over axes of pi * |v| / amax."""
+    """Cycles of a raised-cosine stop: fixed_s if set, else max over axes of pi * |v| / amax.
+
+    The ramp's own deceleration peaks at amax / 2; on top of a plan at up to STOP_SHARE of amax
+    (gateway.config.trajectory) the axis stays within amax all the way down."""
     if fixed_s > 0:
         return max(1, round(fixed_s / cycle_s))
     t = max(math.pi * abs(v) / cycle_s / a for v, a in zip(velocity_per_cycle, amax))

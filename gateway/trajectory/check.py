@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gateway.config import AXIS_NAMES
+from gateway.config.trajectory import STOP_SHARE
 from gateway.kinematics import JointSpace
 
 from .errors import TrajectoryError
@@ -36,6 +37,12 @@ class Limits:
         )
         rates.setflags(write=False)
         return cls(rates)
+
+    @classmethod
+    def stoppable(cls, joints: JointSpace) -> Limits:
+        """The limits every plan keeps (moves, blends, the offline plan's checks): the configured
+        ones, acceleration at STOP_SHARE, so that a stop begun in any cycle stays within amax."""
+        return cls.of(joints, (1.0, STOP_SHARE, 1.0))
 
     @property
     def vmax(self) -> np.ndarray:

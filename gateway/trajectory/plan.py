@@ -24,7 +24,8 @@ class Plan:
     path: (M, 5) the Cartesian reference path in A (poses): the corridor is measured against it.
     roll_deg: largest leftover roll along the path the platform cannot produce (reported, degrees).
     limits: the axis limits the plan was made within (the configured ones times the fractions).
-    full_limits: the configured axis limits.
+    full_limits: the limits every plan keeps: the configured ones, acceleration at STOP_SHARE
+      (Limits.stoppable).
     platform: the kinematics model (for replanning).
     correction: 4x4 transform in A: every correction applied so far, composed (identity if none).
     settled_index: first sample from which the plan follows `path` exactly; before it, a correction is

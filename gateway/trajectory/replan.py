@@ -179,10 +179,11 @@ def plan_joint_move(
     """Jerk-limited move from rest at axis vector `q_start` to rest at axis vector `q_goal`.
 
     All axes start and stop together (Ruckig, time synchronization) and stay within the configured
-    vmax, amax and jmax; the path in between is a straight-ish line in axis space, not in Cartesian
-    space (there is no corridor: the plan's `path` is its own FK), inside the box between the two
-    ends and so inside the limits of both. dt defaults to the config's cycle (2 ms for a bare
-    PosePlatform). The daemon's moves, the approach to a path and the rejoin after a fault use it.
+    vmax and jmax and STOP_SHARE of amax (Limits.stoppable: a stop may begin in any cycle); the
+    path in between is a straight-ish line in axis space, not in Cartesian space (there is no
+    corridor: the plan's `path` is its own FK), inside the box between the two ends and so inside
+    the limits of both. dt defaults to the config's cycle (2 ms for a bare PosePlatform). The
+    daemon's moves, the approach to a path and the rejoin after a fault use it.
     """
     platform, dt = _platform_and_dt(cfg_or_platform, dt)
     q_start = np.asarray(q_start, dtype=float)
@@ -191,7 +192,7 @@ def plan_joint_move(
     platform.joints.check(q_start)
     q_goal = np.asarray(q_goal, dtype=float)
     platform.joints.check(q_goal)
-    limits = Limits.of(platform.joints)
+    limits = Limits.stoppable(platform.joints)
     inp = InputParameter(5)
     inp.current_position = q_start.tolist()
     inp.target_position = q_goal.tolist()

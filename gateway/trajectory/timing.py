@@ -255,7 +255,7 @@ def make_plan(
         path=path,
         roll_deg=float(np.abs(roll).max()),
         limits=limits,
-        full_limits=Limits.of(platform.joints),
+        full_limits=Limits.stoppable(platform.joints),
         platform=platform,
         correction=np.eye(4) if correction is None else np.asarray(correction, dtype=float),
         settled_index=settled_index,

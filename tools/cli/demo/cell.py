@@ -24,7 +24,7 @@ from gateway.messaging import KeySpace, open_session
 from gateway.record import STATES, latest_record, read_record
 from gateway.trajectory.path import load_path
 
-from .plant import CalibrationError, CellPlant
+from .plant import CalibrationError, CellPlant, drilling_tool
 
 CAMERA_RATE_HZ = 2.0
 """Frame rate of the demo's simulated camera: rendering is the costliest part of the simulation and
@@ -46,7 +46,8 @@ def free_port() -> int:
 def demo_config(base: CellConfig, workdir: Path, drives_process: bool = False) -> Path:
     """The base cell as a standalone file in `workdir`: a fresh loopback port, the bus (a virtual
     channel, or udp_multicast for drives in their own process), absolute paths, the run record in
-    workdir/runs, and the demo camera's latency allowance."""
+    workdir/runs, the demo camera's latency allowance and the drilling tool at the installed
+    engine (plant.drilling_tool)."""
     workdir.mkdir(parents=True, exist_ok=True)
     data = base.model_dump(mode="json")
     for section, key in _PATH_FIELDS:
@@ -58,6 +59,7 @@ def demo_config(base: CellConfig, workdir: Path, drives_process: bool = False) -
     else:
         data["can"].update(interface="virtual", channel=f"demo-{uuid.uuid4().hex[:8]}")
     data["gateway"]["record_dir"] = str(workdir / "runs")
+    data["laser"]["tool_in_A"] = drilling_tool(base)
     data["correction"]["max_age_s"] = CAMERA_LATENCY_S
     data["camera"]["rate_hz"] = CAMERA_RATE_HZ
     # The simulated drives share this process (and its GIL) with the loop: SCHED_FIFO keeps the

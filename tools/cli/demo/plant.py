@@ -32,6 +32,17 @@ its normal is turned this much about Y_A and Z_A (deg) from the tool axis. The d
 (`cellgate align`) takes it out."""
 
 
+def drilling_tool(cfg: CellConfig) -> dict:
+    """The demo's `laser.tool_in_A`: the drilling tool as the config orients it, placed to face the
+    installed engine's target centre (the nominal path end) at laser.standoff_mm. The shipped tool
+    faces the home pose; at the path's end it would be 3 m away and every turn of the alignment
+    about its drilling point would swing the engine by tens of mm."""
+    tool = ToolFrame.from_config(cfg.laser)
+    end = (nacelle_transform(cfg) @ path_transforms(np.atleast_2d(load_path(cfg)[-1]))[0])[:3, 3]
+    position = end - cfg.laser.standoff_mm * tool.rotation.apply([0.0, 0.0, 1.0])
+    return {"position_mm": [float(v) for v in position], "rpy_deg": list(cfg.laser.tool_in_A.rpy_deg)}
+
+
 @dataclass(frozen=True)
 class CalibrationError:
     """E = [RotZ(yaw) RotY(pitch), offset]: the true nacelle frame in the calibrated one.

@@ -52,7 +52,7 @@ from vision.render import Effects, render_frame
 from vision.service import VisionService
 
 from .cell import ProgressLine, drilling_figures, record_figures
-from .plant import CalibrationError, CellPlant
+from .plant import CalibrationError, CellPlant, drilling_tool
 
 VISION_LATENCY_S = {"ellipse": 0.10, "lowrank": 0.10, "track": 0.012, "none": 0.012}
 """Capture to publication per stage, s: medians of tools/bench/vision.py (full solve ~100 ms,
@@ -78,7 +78,8 @@ def sensor_window(base: CellConfig) -> dict:
 
 def sim_config(base: CellConfig, workdir: Path) -> CellConfig:
     """The base cell for a simulated-time run: a private virtual channel, the record in workdir,
-    wall-clock windows opened (see the module docstring), the camera's sensor window."""
+    wall-clock windows opened (see the module docstring), the camera's sensor window, the drilling
+    tool at the installed engine (plant.drilling_tool)."""
     data = base.model_dump(mode="json")
     data["camera"].update(sensor_window(base))
     for section, key in (("trajectory", "path"), ("drives", "eds"), ("laser", "calibration")):
@@ -87,6 +88,7 @@ def sim_config(base: CellConfig, workdir: Path) -> CellConfig:
     data["can"].update(interface="virtual", channel=f"sim-{uuid.uuid4().hex[:8]}")
     data["gateway"].update(record_dir=str(workdir / "runs"), rt_priority=0, heartbeat_timeout_ms=60000.0)
     data["camera"]["rate_hz"] = CAMERA_RATE_HZ
+    data["laser"]["tool_in_A"] = drilling_tool(base)
     path = workdir / "cell.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return load_config(path)
@@ -182,7 +184,8 @@ def run_sim(
             if corrected and status["job"] and status["job"]["state"] == "completed":
                 sim0 = clock.stamp()
                 try:
-                    result = gw.command("align", AlignRequest())
+                    # its timeouts are of wall time, which a simulated move takes as the CPU allows
+                    result = gw.command("align", AlignRequest(timeout_s=600.0))
                 except CellgateError as exc:
                     result = {"converged": False, "reason": str(exc), "steps": []}
                 q = plant.platform.joints.from_counts(np.array(gw.loop.snapshot_now.actual))
