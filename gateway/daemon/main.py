@@ -54,6 +54,14 @@ def setup_logging(level: int = logging.INFO) -> None:
     logging.getLogger("can").setLevel(logging.WARNING)
 
 
+def _helpers_realtime(cfg: CellConfig, gateway: Gateway) -> None:
+    """Every thread but the loop's just below the loop's priority: a helper thread preempted while it
+    holds the GIL stalls the loop (priority inversion through the GIL), and the gateway's heartbeat
+    producer, Zenoh's threads, the workers and simulated drives must keep their pace."""
+    if cfg.gateway.rt_priority > 0:
+        set_threads_realtime(cfg.gateway.rt_priority - 1, skip={gateway.loop_thread_id})
+
+
 def run_daemon(cfg: CellConfig, stop: threading.Event | None = None, drives=None) -> int:
     """Run until `stop` is set or SIGTERM/SIGINT arrives; returns the exit status.
 
@@ -82,14 +90,13 @@ def run_daemon(cfg: CellConfig, stop: threading.Event | None = None, drives=None
         session = open_session(cfg, hub=True)
         gateway.session = session
         gateway.configure()
+        # before enabling: the heartbeat the drives consume from here on must not wait behind the
+        # machine's other work (a late one faults them, EMCY 0x8130), nor must simulated drives
+        _helpers_realtime(cfg, gateway)
         gateway.activate()
         service = ZenohService(gateway, session)
         corrections = CorrectionWorker(gateway.corrector, session)
-        if cfg.gateway.rt_priority > 0:
-            # A helper thread preempted while it holds the GIL stalls the loop (priority inversion
-            # through the GIL): Zenoh's threads, the workers and the simulated drives' threads run
-            # just below the loop's priority (the loop itself reads the CAN bus).
-            set_threads_realtime(cfg.gateway.rt_priority - 1, skip={gateway.loop_thread_id})
+        _helpers_realtime(cfg, gateway)  # and the threads started since
         log.info(
             "ready",
             extra={
