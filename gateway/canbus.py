@@ -46,11 +46,15 @@ def foreign_interfaces() -> list[str]:
 
 
 def enlarge_receive_buffer(bus: can.BusABC, size: int = 4 << 20) -> None:
-    """Give a SocketCAN socket a large receive buffer, so a process that stalls for a moment (one
-    shared CPU inside UML) queues a second of frames instead of dropping SDO requests or SYNCs."""
+    """Give a SocketCAN or udp_multicast socket a large receive buffer, so a process that stalls for
+    a moment (one shared CPU inside UML, a loaded machine) queues a second of frames instead of
+    dropping them: a dropped RPDO makes the next target two plan steps away (EMCY 0x8400 at speed),
+    and the default 208 KiB hold only about 50 ms of a 2 ms cycle's datagrams."""
     sock = getattr(bus, "socket", None)
+    if sock is None:  # python-can's UdpMulticastBus keeps its socket in its transport object
+        sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
     if sock is None:
-        return  # not SocketCAN (the virtual bus queues without limit)
+        return  # the virtual bus queues without limit
     for option in (_SO_RCVBUFFORCE, socket.SO_RCVBUF):  # FORCE passes rmem_max where permitted
         try:
             sock.setsockopt(socket.SOL_SOCKET, option, size)

@@ -18,15 +18,13 @@ import sys
 import threading
 import time
 
-import numpy as np
-
-from gateway.config import AXIS_NAMES, load_config
-from gateway.messaging import KeySpace, MessageError, decode, open_session
-from gateway.messaging.gateway import GatewayStatus
+from gateway.config import load_config
+from gateway.messaging import open_session
 from vision.render import Effects
 from vision.sim_camera import CameraSimulator
 
 from . import error_args, error_of
+from .follow import StatusFollower
 from .plant import CellPlant
 
 
@@ -41,19 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
 
-    latest: list[GatewayStatus] = []
-    fresh = threading.Event()
-
-    def on_status(sample) -> None:
-        try:
-            status = decode(GatewayStatus, sample.payload.to_bytes())
-        except MessageError:
-            return
-        latest[:] = [status]
-        fresh.set()
-
     session = open_session(cfg)
-    sub = session.declare_subscriber(KeySpace(cfg.cell_id).gateway_status, on_status)
+    follower = StatusFollower(session, cfg.cell_id, plant.platform.joints)
     # 4x4 rays on edge pixels: ~0.1 s a frame instead of ~0.6 s at 16x16 (the bench renders at 16x16).
     camera = CameraSimulator(cfg, Effects(supersample=4), session=session, seed=args.seed)
     period = 1.0 / cfg.camera.rate_hz
@@ -61,19 +48,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         while not stop.wait(max(0.0, due - time.monotonic())):
             due = max(due + period, time.monotonic())
-            if not fresh.wait(0.5):
-                continue
-            fresh.clear()
-            status = latest[0]
-            if status.actual_stamp is None:
-                continue
-            counts = np.array([status.axes[n].actual_counts for n in AXIS_NAMES])
-            camera.publish(
-                plant.target_in_B(plant.platform.joints.from_counts(counts)), stamp=status.actual_stamp
-            )
+            seen = follower.next(0.5)
+            if seen is not None:
+                q, stamp = seen
+                camera.publish(plant.target_in_B(q), stamp=stamp)
     finally:
         camera.close()
-        sub.undeclare()
+        follower.close()
         session.close()
     return 0
 

@@ -16,17 +16,15 @@ import signal
 import sys
 import threading
 
-import numpy as np
-
 from gateway.align import ToolFrame
-from gateway.config import AXIS_NAMES, load_config
-from gateway.messaging import KeySpace, MessageError, decode, encode, open_session
-from gateway.messaging.gateway import GatewayStatus
+from gateway.config import load_config
+from gateway.messaging import KeySpace, encode, open_session
 from vision.laser.sensors import SimulatedSensors
 from vision.laser.service import raw_message
 from vision.laser.sim import surface_in_tool
 
 from . import error_args, error_of
+from .follow import StatusFollower
 from .plant import CellPlant
 
 RATE_HZ = 20.0
@@ -45,38 +43,23 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
 
-    latest: list[GatewayStatus] = []
-    fresh = threading.Event()
-
-    def on_status(sample) -> None:
-        try:
-            latest[:] = [decode(GatewayStatus, sample.payload.to_bytes())]
-        except MessageError:
-            return
-        fresh.set()
-
     keys = KeySpace(cfg.cell_id)
     session = open_session(cfg)
-    sub = session.declare_subscriber(keys.gateway_status, on_status)
+    follower = StatusFollower(session, cfg.cell_id, plant.platform.joints)
     pub = session.declare_publisher(keys.laser_raw)
     seq = 0
     try:
         while not stop.wait(1.0 / RATE_HZ):
-            if not fresh.wait(0.5):
+            seen = follower.next(0.5)
+            if seen is None:
                 continue
-            fresh.clear()
-            status = latest[0]
-            if status.actual_stamp is None:
-                continue
-            q = plant.platform.joints.from_counts(
-                np.array([status.axes[n].actual_counts for n in AXIS_NAMES])
-            )
+            q, stamp = seen
             skin = surface_in_tool(panel, plant.platform.forward(q), tool.rotation, tool.position)
-            pub.put(encode(raw_message(sensors.read(skin), status.actual_stamp, seq)))
+            pub.put(encode(raw_message(sensors.read(skin), stamp, seq)))
             seq += 1
     finally:
         pub.undeclare()
-        sub.undeclare()
+        follower.close()
         session.close()
     return 0
 
