@@ -26,7 +26,7 @@ import itertools
 import json
 import time
 
-import _isolate  # noqa: F401  (first: this directory off sys.path)
+import _isolate  # noqa: F401  (before the packages: this directory off sys.path)
 import numpy as np
 from scipy.spatial.transform import Rotation
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 import os
 import sys
 
-import _isolate  # noqa: F401  (first: this directory off sys.path)
+import _isolate  # noqa: F401  (before the packages: this directory off sys.path)
 
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
