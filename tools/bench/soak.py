@@ -1,0 +1,315 @@
+"""Soak of the gateway daemon: jobs back to back at 2 ms for an hour, with vision poses arriving.
+
+    python tools/bench/soak.py [--seconds N] [--pose-hz H] [--sigma-mm S] [--sigma-deg D]
+        [--cyclictest-s S] [--rss-every S] [--seed S] [--config CFG] [--keep DIR]
+
+The daemon (`cellgate run --sim-drives`: the simulated drives inside it, on the virtual bus) runs
+as a process of its own, with a config made as the demo makes it (cellgate.demo.cell.demo_config:
+a free loopback port, the run record in a temporary directory) at a 2 ms cycle. This process
+starts the default job again as soon as the last one has ended and its final alignment at rest is
+done, for N seconds (default 3600; the job running at the end is let finish), while a synthetic
+camera publishes vision poses on cell/<id>/vision/pose at H Hz: the true target pose
+(cellgate.demo.plant.CellPlant, off by the demo's calibration error) at the axes' actual positions
+of the newest status, plus Gaussian noise of the stated sigma, stamped with the status's
+actual_stamp. No image is rendered: the soak measures the gateway, not the renderer. A fault is
+reset and the soak goes on.
+
+Prints one JSON object:
+
+    {"jobs": {"run", "by_outcome", "runs": [...]}, "cycles": {...}, "rss_mb": {...},
+     "record": {...}, "corrections": {...}, "cyclictest": {"before", "after"}, "late_budget": {...}}
+
+cycles: the daemon's counters (status `cycle`: count, late, missed, overruns, held). record_cycles:
+the run record's rows, its cycle slots on the loop's clock, missed (slots without a row), jitter
+p99. rss_mb: the daemon's VmRSS sampled every S s; `start` after the first job, `end`, `growth`,
+and `slope_per_h` (a straight line fitted from the first job's end on). record: bytes on disk
+against the prediction (docs/benchmarks.md, "Soak": one CYCLE_DTYPE row per cycle slot, plus
+POSE_EVENT_BYTES per fused pose). cyclictest (tools/bench/rt_loop.py's helper) runs at the same
+period and priority for a short window right before and right after; late_budget sets the daemon's
+missed and late cycles against cyclictest's late wake-ups, scaled to the soak's length.
+Exit status 1 if a job faulted or the daemon died.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+if not __package__:  # run as a script: this directory off sys.path, the repository's root on it
+    import _isolate  # noqa: F401
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+import numpy as np
+
+from cellgate.demo import error_args, error_of
+from cellgate.demo.cell import _spawn, _stop, _wait_job, _wait_ready, demo_config
+from cellgate.demo.plant import CellPlant
+from gateway.config import AXIS_NAMES, load_config
+from gateway.daemon.client import DaemonClient, DaemonError
+from gateway.messaging import encode
+from gateway.messaging.vision import PoseSigma, VisionPose
+from gateway.record import CYCLE_DTYPE, latest_record, read_record
+from tools.bench.rt_loop import cyclictest
+
+CYCLE_MS = 2.0
+POSE_EVENT_BYTES = 700
+"""events.jsonl bytes per fused vision pose: its `vision_pose` and `estimate` lines (690 B measured);
+the record's other events (state changes, commands, corrections) are a few dozen per job."""
+FINAL_ALIGN_S = 120.0
+"""A job's time limit beyond its planned duration: the final alignment's dwell and moves."""
+
+
+class PoseFeed:
+    """The synthetic camera: the true target pose plus noise, from each new status, at `hz`."""
+
+    def __init__(
+        self, client: DaemonClient, plant: CellPlant, hz: float, sigma_mm: float, sigma_deg: float, seed
+    ):
+        self.plant, self.period = plant, 1.0 / hz
+        self.noise = np.array([sigma_mm] * 3 + [sigma_deg] * 2)
+        self.sigma = PoseSigma(position_mm=[sigma_mm] * 3, rpy_deg=[None, sigma_deg, sigma_deg])
+        self.rng = np.random.default_rng(seed)
+        self.published = 0
+        self._latest = None
+        self._stop = threading.Event()
+        self._status = client.watch_status(self._on_status)
+        self._pub = client.session.declare_publisher(client.keys.vision_pose)
+        self._thread = threading.Thread(target=self._run, name="pose-feed", daemon=True)
+        self._thread.start()
+
+    def _on_status(self, status) -> None:
+        self._latest = status
+
+    def _run(self) -> None:
+        stamp = None
+        while not self._stop.wait(self.period):
+            status = self._latest
+            if status is None or status.actual_stamp is None or status.actual_stamp == stamp:
+                continue  # no new feedback: a repeated stamp would be refused as a replay
+            stamp = status.actual_stamp
+            q = self.plant.platform.joints.from_counts(
+                np.array([status.axes[n].actual_counts for n in AXIS_NAMES])
+            )
+            x, y, z, _roll, pitch, yaw = self.plant.target_in_B(q)
+            seen = np.array([x, y, z, pitch, yaw]) + self.rng.normal(0.0, self.noise)
+            pose = VisionPose(
+                stamp=stamp,
+                seq=self.published,
+                position_mm=seen[:3].tolist(),
+                rpy_deg=[None, *seen[3:].tolist()],
+                valid=True,
+                stage="track",
+                latency_ms=1e3 * (time.time() - stamp),
+                sigma=self.sigma,
+            )
+            self._pub.put(encode(pose))
+            self.published += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._pub.undeclare()
+        self._status.undeclare()
+
+
+class RssSampler:
+    """The daemon's resident set (VmRSS, /proc/PID/status) every `every` s: [(s since start, MB)]."""
+
+    def __init__(self, pid: int, every: float):
+        self.path = Path(f"/proc/{pid}/status")
+        self.t0 = time.monotonic()
+        self.samples: list[tuple[float, float]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(every,), name="rss", daemon=True)
+        self._thread.start()
+
+    def sample(self) -> tuple[float, float] | None:
+        try:
+            lines = self.path.read_text().splitlines()
+        except OSError:  # the daemon has gone
+            return None
+        kb = next(int(line.split()[1]) for line in lines if line.startswith("VmRSS:"))
+        self.samples.append((time.monotonic() - self.t0, kb / 1024))
+        return self.samples[-1]
+
+    def _run(self, every: float) -> None:
+        while not self._stop.wait(every):
+            self.sample()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def summary(self, start: tuple[float, float] | None) -> dict:
+        """Growth from `start` (the sample after the first job) to the last sample, and its slope."""
+        end = self.samples[-1] if self.samples else None
+        after = np.array([s for s in self.samples if start is not None and s[0] >= start[0]])
+        slope = float(np.polyfit(after[:, 0] / 3600, after[:, 1], 1)[0]) if len(after) >= 3 else None
+        return {
+            "start": start[1] if start else None,
+            "end": end[1] if end else None,
+            "growth": end[1] - start[1] if start and end else None,
+            "slope_per_h": slope,
+            "samples": [[round(t, 1), round(mb, 2)] for t, mb in self.samples],
+        }
+
+
+def run_jobs(client: DaemonClient, seconds: float, on_first_end) -> list[dict]:
+    """The default job, again and again until `seconds` have passed; a fault is reset."""
+    runs: list[dict] = []
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        t0 = time.monotonic()
+        started = client.command("start")
+        status = _wait_job(client, started["job"], started["duration_s"] + FINAL_ALIGN_S, lambda _m: None)
+        final = status.corrections.get("final") or {}
+        runs.append(
+            {
+                "id": started["job"],
+                "state": status.job.state,
+                "final_alignment": final.get("state"),
+                "seconds": round(time.monotonic() - t0, 1),
+                "fault": status.fault.message if status.fault else None,
+            }
+        )
+        if len(runs) == 1:
+            on_first_end()
+        if status.fault is not None:
+            client.command("reset")
+    return runs
+
+
+def record_size(cfg, path: Path, poses_fused: int) -> dict:
+    """The run record on disk against its prediction, and the record's own cycle figures."""
+    _header, cycles, events = read_record(path)
+    files = {p.name: p.stat().st_size for p in path.iterdir()}
+    # cycle slots on the loop's clock: a missed cycle leaves a slot without a row
+    slots = round((cycles["t_s"][-1] - cycles["t_s"][0]) / cfg.cycle_s) + 1 if len(cycles) else 0
+    predicted = slots * CYCLE_DTYPE.itemsize + poses_fused * POSE_EVENT_BYTES + files["header.json"]
+    total = sum(files.values())
+    jitter = np.abs(cycles["jitter_us"].astype(float))
+    return {
+        "record": {
+            "bytes": total,
+            "files": files,
+            "predicted_bytes": predicted,
+            "ratio": total / predicted if predicted else None,
+            "bytes_per_cycle": CYCLE_DTYPE.itemsize,
+            "lost_rows": sum(e.get("lost_rows", 0) for e in events if e.get("kind") == "record_overflow"),
+        },
+        "record_cycles": {
+            "rows": len(cycles),
+            "slots": slots,
+            "missed": slots - len(cycles),
+            "jitter_p99_us": float(np.percentile(jitter, 99)) if len(jitter) else None,
+        },
+    }
+
+
+def late_budget(cycles: dict, seconds: float, window_s: float, before: dict | None, after: dict | None):
+    """The daemon's missed and late cycles against cyclictest's late wake-ups over the soak's length."""
+    ct = [c for c in (before, after) if c is not None]
+    if not ct:
+        return None
+    late = max(c["late"] for c in ct)
+    return {
+        "daemon_missed": cycles["missed"],
+        "daemon_late": cycles["late"],
+        "cyclictest_late_per_window": late,
+        "allowed": round(2 * late * seconds / window_s) + 3,  # rt_loop.py's budget, scaled to the soak
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=3600.0, help="run jobs for this long, s (default 3600)")
+    ap.add_argument("--pose-hz", type=float, default=10.0, help="vision poses per second (default 10)")
+    ap.add_argument("--sigma-mm", type=float, default=0.05, help="pose position noise, 1 sigma, mm")
+    ap.add_argument("--sigma-deg", type=float, default=0.01, help="pose pitch and yaw noise, 1 sigma, deg")
+    ap.add_argument(
+        "--cyclictest-s", type=float, help="cyclictest window before and after, s (default N/8, 5-30)"
+    )
+    ap.add_argument("--rss-every", type=float, default=5.0, help="RSS sample interval, s (default 5)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--config", help="cell config (default: the project's config/cell.yaml)")
+    ap.add_argument("--keep", type=Path, metavar="DIR", help="run in DIR and keep it (config, logs, record)")
+    error_args(ap)
+    args = ap.parse_args(argv)
+    ct_s = args.cyclictest_s or min(30.0, max(5.0, args.seconds / 8))
+    base = load_config(args.config, overrides={"cycle_ms": CYCLE_MS})
+    priority = max(base.gateway.rt_priority, 50)  # demo_config's priority
+    before = cyclictest(CYCLE_MS * 1000, priority, ct_s)
+    with tempfile.TemporaryDirectory(prefix="cellgate-soak-") as tmp:
+        workdir = args.keep or Path(tmp)
+        cfg_path = demo_config(base, workdir)
+        cfg = load_config(cfg_path)
+        daemon = _spawn(
+            workdir, "gateway", ["cellgate.main", "run", "--config", str(cfg_path), "--sim-drives"]
+        )
+        rss = RssSampler(daemon.pid, args.rss_every)
+        first: list = []
+        feed = None
+        t0 = time.monotonic()
+        try:
+            with DaemonClient(cfg) as client:
+                _wait_ready(client, daemon)
+                feed = PoseFeed(
+                    client,
+                    CellPlant(cfg, error_of(args)),
+                    args.pose_hz,
+                    args.sigma_mm,
+                    args.sigma_deg,
+                    args.seed,
+                )
+                try:
+                    runs = run_jobs(client, args.seconds, lambda: first.append(rss.sample()))
+                finally:
+                    feed.close()
+                status = client.next_status()
+            rss.sample()
+        except DaemonError as exc:
+            print(f"soak: {exc}", file=sys.stderr)
+            runs, status = [], None
+        finally:
+            wall = time.monotonic() - t0
+            rss.close()
+            _stop(daemon)
+        counts = status.corrections if status else {}
+        record = record_size(cfg, latest_record(workdir / "runs"), counts.get("fused", 0))
+    after = cyclictest(CYCLE_MS * 1000, priority, ct_s)
+    cycles = {k: status.cycle[k] for k in ("count", "late", "missed", "overruns", "held")} if status else None
+    out = {
+        "bench": "soak",
+        "seconds": args.seconds,
+        "wall_s": round(wall, 1),
+        "cycle_ms": CYCLE_MS,
+        "jobs": {"run": len(runs), "by_outcome": dict(Counter(r["state"] for r in runs)), "runs": runs},
+        "cycles": cycles,
+        **record,
+        "rss_mb": rss.summary(first[0] if first else None),
+        "corrections": {
+            "poses_published": feed.published if feed else 0,
+            **{
+                k: counts.get(k, 0)
+                for k in ("applied", "fused", "rejected", "invalid", "replayed", "skipped")
+            },
+            "by_reason": counts.get("by_reason", {}),
+        },
+        "cyclictest": {"before": before, "after": after, "window_s": ct_s, "priority": priority},
+        "late_budget": late_budget(cycles, wall, ct_s, before, after) if cycles else None,
+        "daemon_exit": daemon.returncode,
+    }
+    print(json.dumps(out))
+    faulted = status is None or any(r["state"] == "faulted" or r["fault"] for r in runs)
+    return 1 if faulted else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
