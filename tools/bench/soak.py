@@ -120,12 +120,15 @@ class PoseFeed:
 
 
 class RssSampler:
-    """The daemon's resident set (VmRSS, /proc/PID/status) every `every` s: [(s since start, MB)]."""
+    """The daemon's resident set (VmRSS, /proc/PID/status) every `every` s, and at each job's end."""
 
     def __init__(self, pid: int, every: float):
         self.path = Path(f"/proc/{pid}/status")
         self.t0 = time.monotonic()
         self.samples: list[tuple[float, float]] = []
+        self.job_ends: list[tuple[float, float]] = []
+        """At rest after each job and its final alignment: the same point of every job, so what
+        one job's plans and estimate hold in between does not count as growth."""
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, args=(every,), name="rss", daemon=True)
         self._thread.start()
@@ -139,6 +142,10 @@ class RssSampler:
         self.samples.append((time.monotonic() - self.t0, kb / 1024))
         return self.samples[-1]
 
+    def job_end(self) -> None:
+        if (s := self.sample()) is not None:
+            self.job_ends.append(s)
+
     def _run(self, every: float) -> None:
         while not self._stop.wait(every):
             self.sample()
@@ -147,23 +154,24 @@ class RssSampler:
         self._stop.set()
         self._thread.join()
 
-    def summary(self, start: tuple[float, float] | None) -> dict:
-        """Growth from `start` (the sample after the first job) to the last sample, and its slope."""
-        end = self.samples[-1] if self.samples else None
-        after = np.array([s for s in self.samples if start is not None and s[0] >= start[0]])
-        slope = float(np.polyfit(after[:, 0] / 3600, after[:, 1], 1)[0]) if len(after) >= 3 else None
+    def summary(self) -> dict:
+        """From the first job's end to the last's: growth, and the slope of a line through every job's end."""
+        ends = np.array(self.job_ends)
+        mb = [mb for _t, mb in self.samples]
         return {
-            "start": start[1] if start else None,
-            "end": end[1] if end else None,
-            "growth": end[1] - start[1] if start and end else None,
-            "slope_per_h": slope,
+            "start": float(ends[0, 1]) if len(ends) else None,
+            "end": float(ends[-1, 1]) if len(ends) else None,
+            "growth": float(ends[-1, 1] - ends[0, 1]) if len(ends) else None,
+            "slope_per_h": float(np.polyfit(ends[:, 0] / 3600, ends[:, 1], 1)[0]) if len(ends) > 1 else None,
+            "peak": max(mb) if mb else None,
+            "at_job_ends": [[round(t, 1), round(mb, 2)] for t, mb in self.job_ends],
             "samples": [[round(t, 1), round(mb, 2)] for t, mb in self.samples],
         }
 
 
-def run_jobs(client: DaemonClient, seconds: float, on_first_end) -> list[dict]:
-    """The default job, again and again until `seconds` have passed; a fault is reset."""
-    runs: list[dict] = []
+def run_jobs(client: DaemonClient, daemon, seconds: float, runs: list[dict], on_end) -> None:
+    """The default job, again and again until `seconds` have passed, into `runs`; a fault is reset
+    and its job (paused by the reset) aborted."""
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         t0 = time.monotonic()
@@ -179,11 +187,11 @@ def run_jobs(client: DaemonClient, seconds: float, on_first_end) -> list[dict]:
                 "fault": status.fault.message if status.fault else None,
             }
         )
-        if len(runs) == 1:
-            on_first_end()
         if status.fault is not None:
             client.command("reset")
-    return runs
+            client.command("abort")
+            _wait_ready(client, daemon)
+        on_end()
 
 
 def record_size(cfg, path: Path, poses_fused: int) -> dict:
@@ -254,29 +262,23 @@ def main(argv: list[str] | None = None) -> int:
             workdir, "gateway", ["cellgate.main", "run", "--config", str(cfg_path), "--sim-drives"]
         )
         rss = RssSampler(daemon.pid, args.rss_every)
-        first: list = []
-        feed = None
+        runs: list[dict] = []
+        feed = status = error = None
         t0 = time.monotonic()
         try:
             with DaemonClient(cfg) as client:
                 _wait_ready(client, daemon)
-                feed = PoseFeed(
-                    client,
-                    CellPlant(cfg, error_of(args)),
-                    args.pose_hz,
-                    args.sigma_mm,
-                    args.sigma_deg,
-                    args.seed,
-                )
+                plant = CellPlant(cfg, error_of(args))
+                feed = PoseFeed(client, plant, args.pose_hz, args.sigma_mm, args.sigma_deg, args.seed)
                 try:
-                    runs = run_jobs(client, args.seconds, lambda: first.append(rss.sample()))
+                    run_jobs(client, daemon, args.seconds, runs, rss.job_end)
+                except DaemonError as exc:
+                    error = str(exc)
                 finally:
                     feed.close()
                 status = client.next_status()
-            rss.sample()
         except DaemonError as exc:
-            print(f"soak: {exc}", file=sys.stderr)
-            runs, status = [], None
+            error = error or str(exc)
         finally:
             wall = time.monotonic() - t0
             rss.close()
@@ -293,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
         "jobs": {"run": len(runs), "by_outcome": dict(Counter(r["state"] for r in runs)), "runs": runs},
         "cycles": cycles,
         **record,
-        "rss_mb": rss.summary(first[0] if first else None),
+        "rss_mb": rss.summary(),
         "corrections": {
             "poses_published": feed.published if feed else 0,
             **{
@@ -305,9 +307,10 @@ def main(argv: list[str] | None = None) -> int:
         "cyclictest": {"before": before, "after": after, "window_s": ct_s, "priority": priority},
         "late_budget": late_budget(cycles, wall, ct_s, before, after) if cycles else None,
         "daemon_exit": daemon.returncode,
+        "error": error,
     }
     print(json.dumps(out))
-    faulted = status is None or any(r["state"] == "faulted" or r["fault"] for r in runs)
+    faulted = error is not None or any(r["state"] == "faulted" or r["fault"] for r in runs)
     return 1 if faulted else 0
 
 
