@@ -1,11 +1,15 @@
 """Soak of the gateway daemon: jobs back to back at 2 ms for an hour, with vision poses arriving.
 
     python tools/bench/soak.py [--seconds N] [--pose-hz H] [--sigma-mm S] [--sigma-deg D]
-        [--cyclictest-s S] [--rss-every S] [--seed S] [--config CFG] [--keep DIR]
+        [--cyclictest-s S] [--rss-every S] [--drives daemon|process] [--seed S] [--config CFG]
+        [--keep DIR]
 
 The daemon (`cellgate run --sim-drives`: the simulated drives inside it, on the virtual bus) runs
 as a process of its own, with a config made as the demo makes it (cellgate.demo.cell.demo_config:
-a free loopback port, the run record in a temporary directory) at a 2 ms cycle. This process
+a free loopback port, the run record in a temporary directory) at a 2 ms cycle. `--drives process`
+puts the drives in a `cellgate drives` process of their own on udp_multicast instead, as the demo's
+`--drives process` does (the benchmark re-executes itself in a loopback-only network namespace,
+cellgate.netns): then they do not share the daemon's interpreter. This process
 starts the default job again as soon as the last one has ended and its final alignment at rest is
 done, for N seconds (default 3600; the job running at the end is let finish), while a synthetic
 camera publishes vision poses on cell/<id>/vision/pose at H Hz: the true target pose
@@ -48,9 +52,11 @@ if not __package__:  # run as a script: this directory off sys.path, the reposit
 
 import numpy as np
 
+from cellgate import netns
 from cellgate.demo import error_args, error_of
 from cellgate.demo.cell import _spawn, _stop, _wait_job, _wait_ready, demo_config
 from cellgate.demo.plant import CellPlant
+from gateway.canbus import foreign_interfaces
 from gateway.config import AXIS_NAMES, load_config
 from gateway.daemon.client import DaemonClient, DaemonError
 from gateway.messaging import encode
@@ -248,19 +254,33 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--config", help="cell config (default: the project's config/cell.yaml)")
     ap.add_argument("--keep", type=Path, metavar="DIR", help="run in DIR and keep it (config, logs, record)")
+    ap.add_argument(
+        "--drives",
+        choices=("daemon", "process"),
+        default="daemon",
+        help="simulated drives inside the daemon (default) or in a process of their own",
+    )
     error_args(ap)
     args = ap.parse_args(argv)
+    if args.drives == "process" and foreign_interfaces():  # not in a loopback-only namespace yet
+        if not netns.available():
+            ap.error("--drives process needs a loopback-only network namespace (unshare and ip)")
+        argv = sys.argv[1:] if argv is None else argv
+        return netns.run([sys.executable, str(Path(__file__).resolve()), *argv])
     ct_s = args.cyclictest_s or min(30.0, max(5.0, args.seconds / 8))
     base = load_config(args.config, overrides={"cycle_ms": CYCLE_MS})
     priority = max(base.gateway.rt_priority, 50)  # demo_config's priority
     before = cyclictest(CYCLE_MS * 1000, priority, ct_s)
     with tempfile.TemporaryDirectory(prefix="cellgate-soak-") as tmp:
         workdir = args.keep or Path(tmp)
-        cfg_path = demo_config(base, workdir)
+        cfg_path = demo_config(base, workdir, drives_process=args.drives == "process")
         cfg = load_config(cfg_path)
-        daemon = _spawn(
-            workdir, "gateway", ["cellgate.main", "run", "--config", str(cfg_path), "--sim-drives"]
-        )
+        run = ["cellgate.main", "run", "--config", str(cfg_path)]
+        drives = None
+        if args.drives == "process":  # just below the loop's priority, as the demo runs them
+            drives_cmd = ["cellgate.main", "drives", "--config", str(cfg_path)]
+            drives = _spawn(workdir, "drives", drives_cmd, fifo=cfg.gateway.rt_priority - 5)
+        daemon = _spawn(workdir, "gateway", run if drives else [*run, "--sim-drives"])
         rss = RssSampler(daemon.pid, args.rss_every)
         runs: list[dict] = []
         feed = status = error = None
@@ -282,7 +302,8 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             wall = time.monotonic() - t0
             rss.close()
-            _stop(daemon)
+            for proc in [daemon, *([drives] if drives else [])]:
+                _stop(proc)
         counts = status.corrections if status else {}
         record = record_size(cfg, latest_record(workdir / "runs"), counts.get("fused", 0))
     after = cyclictest(CYCLE_MS * 1000, priority, ct_s)
@@ -292,6 +313,7 @@ def main(argv: list[str] | None = None) -> int:
         "seconds": args.seconds,
         "wall_s": round(wall, 1),
         "cycle_ms": CYCLE_MS,
+        "drives": args.drives,
         "jobs": {"run": len(runs), "by_outcome": dict(Counter(r["state"] for r in runs)), "runs": runs},
         "cycles": cycles,
         **record,
