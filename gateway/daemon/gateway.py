@@ -311,6 +311,9 @@ class Gateway:
                 master.boot(lost)
                 master.configure(lost)
                 master.start(lost)
+                # their position as it is now before the loop streams to them again (the last one
+                # read may be from before they fell out, and they hold the target they last took)
+                self._require_feedback(lost)
         finally:
             for link in lost:
                 link.active = True
@@ -325,14 +328,16 @@ class Gateway:
             "re_enabled": [lk.axis for lk in off],
         }
 
-    def _require_feedback(self, fresh_cycles: int = 2) -> None:
-        """Every drive's position TPDO is current, within a heartbeat timeout: a node that fell
-        silent is not back merely because its heartbeat is not overdue yet (MasterError if not)."""
+    def _require_feedback(self, links=None, fresh_cycles: int = 2) -> None:
+        """Every drive's (or these links') position TPDO is current, within a heartbeat timeout: a
+        node that fell silent is not back merely because its heartbeat is not overdue yet
+        (MasterError if not)."""
         master = self.master
         timeout = self.cfg.gateway.heartbeat_timeout_ms / 1000
+        links = master.links if links is None else links
 
         def stale() -> list:
-            return [lk for lk in master.links if master.sync_count - lk.feedback_sync > fresh_cycles]
+            return [lk for lk in links if master.sync_count - lk.feedback_sync > fresh_cycles]
 
         try:
             self._wait(lambda: not stale(), timeout, "position feedback")

@@ -49,6 +49,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from gateway.cia import NMT_OPERATIONAL
 from gateway.config import AXIS_NAMES, CellConfig
 from gateway.errors import CellgateError
 from gateway.kinematics import PosePlatform
@@ -354,10 +355,15 @@ class RtLoop:
         # 1. next planned sample (job, move or hold) ------------------------------------------------
         dropped = None
         for i, link in enumerate(links):
-            on = link.state == "OPERATION ENABLED"
+            # a node out of NMT OPERATIONAL (or being reconfigured) takes no RPDO: it is streamed its
+            # own position, like a disabled one (supervision names the cause), never coupled to its
+            # partner slider, so it never comes back to a jump
+            live = link.active and link.nmt_state == NMT_OPERATIONAL
+            on = link.state == "OPERATION ENABLED" and live
             if (
                 self.enabled[i]
                 and not on
+                and live
                 and self.state not in (S.DISABLED, S.ENABLING, S.FAULT, S.DISABLING)
             ):
                 dropped = Fault(

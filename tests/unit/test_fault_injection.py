@@ -1,0 +1,228 @@
+"""Fault injection on the host: each fault of docs/faults.md's "real-time loop" section that needs
+more than a drive fault, injected mid-job (or at idle), and the reaction it must get.
+
+In-process (the real Gateway, the simulated drives, python-can's virtual bus, as in
+test_gateway_loop.py): an EMCY storm and junk frames sent by a third bus on the same channel, an
+NMT stop-all, delayed TPDOs. The daemon in its own process (`cellgate run --sim-drives`) where a
+process must be killed or its Zenoh link cut. Times are bounded generously (a loaded 2-core
+machine); the measured ones are printed (`pytest -s`) for docs/faults.md.
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+import struct
+import time
+
+import can
+import numpy as np
+
+from gateway.config import AXIS_NAMES
+from gateway.record import STATES, read_record
+from gateway.rt.loop import Job
+from tests.unit.test_gateway_loop import Q1, cell, line_plan, wait_for
+
+__all__ = ["cell"]  # the in-process cell fixture of test_gateway_loop
+
+STOP_BOUND_S = 5.0
+"""Injection to the controlled stop's end, s: generous (the stop ramp itself takes < 1 s)."""
+
+
+def third_bus(cfg) -> can.BusABC:
+    """Another node on the cell's virtual channel: a faulty device, or a stranger on the bus."""
+    return can.Bus(interface="virtual", channel=cfg.can.channel)
+
+
+def record_of(gw):
+    gw.loop.flush_events()
+    gw.record.flush()
+    return read_record(gw.record.path)
+
+
+def assert_no_step_beyond_the_plan(cfg, rows, plan, taken=None) -> None:
+    """No commanded target moved further in one cycle than the plan's own largest step (+1 count);
+    `taken`: only the steps between two rows where it is True."""
+    cpu = np.array([cfg.axes[n].counts_per_unit for n in AXIS_NAMES])
+    planned = np.abs(np.diff(plan.q, axis=0)).max(axis=0) * cpu + 1
+    steps = np.abs(np.diff(rows["cmd"].astype(np.int64), axis=0))
+    if taken is not None:
+        steps = steps[taken[1:] & taken[:-1]]
+    steps = steps.max(axis=0)
+    assert (steps <= planned).all(), dict(zip(AXIS_NAMES, (steps / planned).round(2)))
+
+
+def stop_times(events, injected_wall: float) -> tuple[float, float]:
+    """(s from the injection to FAULT, s from the injection to the job paused at rest), from the
+    record's events (their wall time, stamped where the loop decided)."""
+    fault = next(e for e in events if e["kind"] == "state" and e["new"] == "FAULT")
+    paused = next(e for e in events if e["kind"] == "job_paused")
+    return fault["wall"] - injected_wall, paused["wall"] - injected_wall
+
+
+def fault_logged(caplog, kind: str) -> bool:
+    return any(
+        r.getMessage() == "state" and getattr(r, "fields", {}).get("cause", {}).get("kind") == kind
+        for r in caplog.records
+    )
+
+
+def resume_after_reset(gw) -> None:
+    loop = gw.loop
+    assert gw.reset()["state"] == "PAUSED"
+    loop.resume()
+    wait_for(lambda: loop.state == "IDLE", loop=loop)
+    assert loop.job.state == "completed" and loop.fault is None
+
+
+# -- CAN: a third node on the bus -------------------------------------------------------------------
+def test_an_emcy_storm_stops_the_cell_once_and_reset_resumes(cell, caplog):
+    """5000 EMCY frames of node 3 (B1) in 0.5 s, a stuck producer: the first one faults the cell
+    (controlled stop along the path); the storm neither stalls the loop nor grows its queue (32
+    kept per node), and after it a reset and resume complete the job."""
+    caplog.set_level(logging.INFO, logger="gateway.rt.loop")
+    cfg, drives, gw = cell()
+    loop = gw.loop
+    plan = line_plan(cfg, loop.current_q(), Q1, 3.0)
+    loop.start_job(Job("line", [plan], id=1))
+    wait_for(lambda: loop.playback.u > 300)
+    emcy = struct.pack("<HB5x", 0x5441, 0x21)  # code, error register, no manufacturer bytes
+    frame = can.Message(arbitration_id=0x80 + 3, data=emcy, is_extended_id=False)
+    with third_bus(cfg) as bus:
+        injected = time.time()
+        for burst in range(50):
+            for _ in range(100):
+                bus.send(frame)
+            time.sleep(max(0.0, injected + 0.01 * (burst + 1) - time.time()))
+    wait_for(lambda: loop.state == "FAULT")
+    assert loop.fault.kind == "emcy" and loop.fault.axis == "B1" and "EMCY 0x5441" in loop.fault.message
+    assert gw.status()["fault"]["kind"] == "emcy"
+    wait_for(lambda: loop.job.paused_at is not None, loop=loop)
+    assert loop.job.state == "faulted" and loop.job.paused_at["index"] < len(plan.q) - 1
+    assert len(gw.master.links[2].emergencies) <= 32
+    wait_for(lambda: not gw.master.links[2].emergencies)  # read and dropped as they come, 256 a cycle
+    _, rows, events = record_of(gw)
+    to_fault, to_rest = stop_times(events, injected)
+    print(f"EMCY storm: FAULT after {to_fault * 1e3:.0f} ms, at rest after {to_rest * 1e3:.0f} ms")
+    assert to_rest < STOP_BOUND_S
+    assert_no_step_beyond_the_plan(cfg, rows, plan)
+    assert fault_logged(caplog, "emcy")
+    assert all(d.state.label == "OPERATION ENABLED" for d in drives)  # the drives never faulted
+    resume_after_reset(gw)
+
+
+def junk_frames(rng: random.Random, n: int):
+    """`n` frames at random identifiers 0x001-0x07F (above NMT, below SYNC: unused by CANopen's
+    predefined connection set, and the highest priorities a stranger could take), random data."""
+    for _ in range(n):
+        data = bytes(rng.randrange(256) for _ in range(rng.randrange(9)))
+        yield can.Message(arbitration_id=rng.randrange(1, 0x80), data=data, is_extended_id=False)
+
+
+def test_junk_frames_at_high_priority_identifiers_move_and_stop_nothing(cell):
+    """A flood of 4000 frames at 0x001-0x07F mid-job and at idle: the job completes on its plan,
+    no fault, and at idle no target changes."""
+    cfg, _drives, gw = cell()
+    loop = gw.loop
+    plan = line_plan(cfg, loop.current_q(), Q1, 2.0)
+    rng = random.Random(16)
+    loop.start_job(Job("line", [plan], id=1))
+    wait_for(lambda: loop.playback.u > 200)
+    with third_bus(cfg) as bus:
+        for i, frame in enumerate(junk_frames(rng, 2000)):
+            bus.send(frame)
+            if i % 100 == 99:
+                time.sleep(0.01)
+        wait_for(lambda: loop.state == "IDLE", loop=loop)
+        assert loop.job.state == "completed" and loop.fault is None
+        time.sleep(0.2)
+        held = loop.snapshot_now.cmd
+        for i, frame in enumerate(junk_frames(rng, 2000)):
+            bus.send(frame)
+            if i % 100 == 99:
+                time.sleep(0.01)
+        time.sleep(0.3)
+    assert loop.state == "IDLE" and loop.fault is None and loop.snapshot_now.cmd == held
+    _, rows, _ = record_of(gw)
+    assert_no_step_beyond_the_plan(cfg, rows, plan)
+
+
+def test_an_nmt_stop_all_faults_the_cell_and_reset_recovers_every_node(cell, caplog):
+    """0x000 is NMT: [0x02, 0x00] (stop all nodes) is a real command, not junk. Every drive goes to
+    STOPPED and ignores its RPDOs, so it holds the last target it latched: the drives stop
+    themselves where they were, off the gateway's stop ramp. The gateway faults (`heartbeat`: a
+    node left OPERATIONAL) within a heartbeat period; reset reboots and reconfigures every node and
+    resume rejoins the path and completes it."""
+    caplog.set_level(logging.INFO, logger="gateway.rt.loop")
+    cfg, drives, gw = cell()
+    loop = gw.loop
+    plan = line_plan(cfg, loop.current_q(), Q1, 2.0)
+    loop.start_job(Job("line", [plan], id=1))
+    wait_for(lambda: loop.playback.u > 200)
+    with third_bus(cfg) as bus:
+        injected = time.time()
+        bus.send(can.Message(arbitration_id=0x000, data=[0x02, 0x00], is_extended_id=False))
+    wait_for(lambda: loop.state == "FAULT")
+    assert loop.fault.kind == "heartbeat"
+    assert "left OPERATIONAL (heartbeat says STOPPED)" in loop.fault.message
+    assert all(d.nmt_state == "STOPPED" for d in drives)
+    wait_for(lambda: loop.job.paused_at is not None, loop=loop)
+    _, rows, events = record_of(gw)
+    to_fault, to_rest = stop_times(events, injected)
+    print(f"NMT stop-all: FAULT after {to_fault * 1e3:.0f} ms, ramp ended after {to_rest * 1e3:.0f} ms")
+    assert to_fault < cfg.gateway.heartbeat_ms / 1e3 + 1.0
+    assert fault_logged(caplog, "heartbeat")
+    result = gw.reset()
+    assert sorted(result["recovered"]) == sorted(AXIS_NAMES) and result["state"] == "PAUSED"
+    loop.resume()
+    wait_for(lambda: loop.state == "IDLE", loop=loop)
+    assert loop.job.state == "completed" and loop.fault is None
+    assert (np.abs(np.array(loop.current_q()) - Q1) <= np.array(loop.end_tol)).all()
+    # in FAULT a node out of OPERATIONAL is streamed its last reported position, which it does
+    # not take (no RPDO in STOPPED, none sent while it is reconfigured): every target it took is
+    # in the other rows
+    _, rows, _ = record_of(gw)
+    assert_no_step_beyond_the_plan(cfg, rows, plan, taken=rows["state"] != STATES.index("FAULT"))
+
+
+# -- delayed TPDOs -----------------------------------------------------------------------------------
+def test_tpdos_delayed_within_the_supervision_window_do_not_fault(cell):
+    """Every drive's TPDOs 10 ms (5 cycles) late for the whole job: the feedback and following-error
+    windows hold it, the job completes."""
+    cfg, drives, gw = cell()
+    loop = gw.loop
+    plan = line_plan(cfg, loop.current_q(), Q1, 2.0)
+    loop.start_job(Job("line", [plan], id=1))
+    wait_for(lambda: loop.playback.u > 100)
+    for name in AXIS_NAMES:
+        assert drives.control(f"delay {name} 10").startswith("ok")
+    wait_for(lambda: loop.state == "IDLE", loop=loop)
+    assert loop.job.state == "completed" and loop.fault is None
+    _, rows, _ = record_of(gw)
+    assert_no_step_beyond_the_plan(cfg, rows, plan)
+
+
+def test_tpdos_delayed_beyond_the_feedback_window_stop_the_cell(cell, caplog):
+    """Y's TPDOs 500 ms late mid-job, more than feedback_loss_cycles (here 100 cycles, 200 ms): the
+    gateway calls it lost feedback and stops every axis along the path; with the delay gone and the
+    late frames drained, reset and resume complete the job."""
+    caplog.set_level(logging.INFO, logger="gateway.rt.loop")
+    cfg, drives, gw = cell()
+    loop = gw.loop
+    plan = line_plan(cfg, loop.current_q(), Q1, 3.0)
+    loop.start_job(Job("line", [plan], id=1))
+    wait_for(lambda: loop.playback.u > 200)
+    injected = time.time()
+    assert drives.control("delay Y 500").startswith("ok")
+    wait_for(lambda: loop.state == "FAULT")
+    assert loop.fault.axis == "Y" and loop.fault.kind in ("feedback", "following_error"), loop.fault
+    wait_for(lambda: loop.job.paused_at is not None, loop=loop)
+    _, rows, events = record_of(gw)
+    to_fault, to_rest = stop_times(events, injected)
+    print(f"TPDO 500 ms late: FAULT after {to_fault * 1e3:.0f} ms, at rest after {to_rest * 1e3:.0f} ms")
+    assert to_rest < STOP_BOUND_S
+    assert_no_step_beyond_the_plan(cfg, rows, plan)
+    assert fault_logged(caplog, loop.fault.kind)
+    assert drives.control("delay Y 0").startswith("ok")
+    time.sleep(0.7)  # the frames still delayed arrive (old positions of an axis at rest)
+    resume_after_reset(gw)
