@@ -10,16 +10,24 @@ machine); the measured ones are printed (`pytest -s`) for docs/faults.md.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import random
+import socket
 import struct
+import threading
 import time
+from pathlib import Path
 
 import can
 import numpy as np
+import pytest
+import yaml
 
-from gateway.config import AXIS_NAMES
-from gateway.record import STATES, read_record
+from cellgate.demo.cell import _spawn, _stop, _wait_ready, demo_config
+from gateway.config import AXIS_NAMES, load_config
+from gateway.daemon.client import DaemonClient, DaemonError
+from gateway.record import STATES, latest_record, read_record
 from gateway.rt.loop import Job
 from tests.unit.test_gateway_loop import Q1, cell, line_plan, wait_for
 
@@ -226,3 +234,172 @@ def test_tpdos_delayed_beyond_the_feedback_window_stop_the_cell(cell, caplog):
     assert drives.control("delay Y 0").startswith("ok")
     time.sleep(0.7)  # the frames still delayed arrive (old positions of an axis at rest)
     resume_after_reset(gw)
+
+
+# -- the daemon in its own process ------------------------------------------------------------------
+RUN = ["cellgate.main", "run", "--sim-drives", "--config"]
+
+
+def short_job(workdir: Path) -> str:
+    """A 100 mm straight path from the home pose, a file in the config's directory (1.4 s of
+    approach, 2.8 s of path)."""
+    rows = "".join(f"{10.0 * k - 100:.1f},-150,0\n" for k in range(11))
+    (workdir / "short.csv").write_text("x_mm,z_mm,alpha_deg\n" + rows)
+    return "short.csv"
+
+
+def daemon_config(workdir: Path) -> Path:
+    """The demo's standalone cell (fresh port, virtual bus, record in workdir/runs) with the
+    supervision windows of test_gateway_zenoh: a shared machine stalls the one-process cell for
+    hundreds of ms, which would fault it before these tests inject anything."""
+    path = demo_config(load_config(), workdir)
+    data = yaml.safe_load(path.read_text())
+    data["drives"]["sync_loss_periods"] = 500
+    data["gateway"].update(feedback_loss_cycles=500, overrun_limit=500, heartbeat_timeout_ms=2000.0)
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def wait_status(client: DaemonClient, done, timeout: float = 30.0, daemon=None):
+    """The first published status for which `done(status)` holds."""
+    deadline = time.monotonic() + timeout
+    while not done(status := client.next_status(timeout=5.0)):
+        assert daemon is None or daemon.poll() is None, f"the daemon exited ({daemon.returncode})"
+        assert time.monotonic() < deadline, f"timed out in {status.state}, fault {status.fault}"
+    return status
+
+
+def assert_within_vmax(cfg, rows) -> None:
+    """No commanded step beyond an axis's vmax in one cycle (+1 count): the plan's own bound."""
+    cpu = np.array([cfg.axes[n].counts_per_unit for n in AXIS_NAMES])
+    vmax = np.array([cfg.axes[n].vmax for n in AXIS_NAMES]) * cfg.cycle_s * cpu + 1
+    assert (np.abs(np.diff(rows["cmd"].astype(np.int64), axis=0)).max(axis=0) <= vmax).all()
+
+
+def test_sigkill_mid_job_keeps_the_record_and_a_restart_runs_a_job(tmp_path):
+    """SIGKILL of `cellgate run` 2 s into the standard job: nothing stops the motion in an orderly
+    way (the simulated drives die with it; real drives' heartbeat consumers, 0x1016, see the gateway
+    gone and fault). The record reads back, its last cycle within 0.6 s of the kill (a flush every
+    record_flush_s); a new daemon on the same config (same Zenoh port) reaches IDLE and runs a job."""
+    cfg_path = daemon_config(tmp_path)
+    cfg = load_config(cfg_path)
+    job = short_job(tmp_path)
+    daemon = _spawn(tmp_path, "gateway", [*RUN, str(cfg_path)])
+    try:
+        with DaemonClient(cfg) as client:
+            _wait_ready(client, daemon)
+            client.command("start")
+            wait_status(client, lambda s: s.state == "RUNNING" and s.job.progress > 0, daemon=daemon)
+            time.sleep(2.0)
+            killed = time.time()
+            daemon.kill()
+            daemon.wait(10)
+    finally:
+        _stop(daemon)
+    first = latest_record(tmp_path / "runs")
+    _, rows, events = read_record(first)
+    start = next(e for e in events if e["kind"] == "job_start")
+    running = np.flatnonzero(rows["state"] == STATES.index("RUNNING"))
+    last_wall = start["wall"] + rows["t_s"][-1] - rows["t_s"][running[0]]
+    print(f"SIGKILL: the record's last cycle {1e3 * (killed - last_wall):.0f} ms before the kill")
+    assert -0.05 < killed - last_wall < 0.6
+    assert rows["state"][-1] == STATES.index("RUNNING") and len(running) > 1.5 / cfg.cycle_s
+    assert not [e for e in events if e["kind"] == "job_end"]
+    assert_within_vmax(cfg, rows)
+    again = _spawn(tmp_path, "gateway-again", [*RUN, str(cfg_path)])
+    try:
+        with DaemonClient(cfg) as client:
+            _wait_ready(client, again)
+            job_id = client.command("start", path=job)["job"]
+            done = wait_status(
+                client, lambda s: s.job is not None and s.job.id == job_id and s.state != "RUNNING"
+            )
+            assert done.state == "IDLE" and done.job.state == "completed", (done.state, done.fault)
+    finally:
+        _stop(again)
+    assert again.returncode == 0
+    assert latest_record(tmp_path / "runs") != first and read_record(first)[1].shape == rows.shape
+
+
+class LinkCutter:
+    """A TCP relay on loopback between a Zenoh client and the daemon's endpoint: cut() closes
+    every connection through it and refuses new ones until restore()."""
+
+    def __init__(self, port: int):
+        self.port_to = port
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.port = self.server.getsockname()[1]
+        self.up = True
+        self.sockets: list[socket.socket] = []
+        threading.Thread(target=self._accept, name="link-relay", daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            near, _ = self.server.accept()
+            try:
+                if not self.up:
+                    raise ConnectionRefusedError
+                far = socket.create_connection(("127.0.0.1", self.port_to))
+            except OSError:  # cut, or the daemon not listening yet: the client retries
+                near.close()
+                continue
+            self.sockets += [near, far]
+            for a, b in ((near, far), (far, near)):
+                threading.Thread(target=self._pipe, args=(a, b), daemon=True).start()
+
+    @staticmethod
+    def _pipe(a: socket.socket, b: socket.socket) -> None:
+        with contextlib.suppress(OSError):
+            while data := a.recv(65536):
+                b.sendall(data)
+        for end in (a, b):
+            with contextlib.suppress(OSError):
+                end.shutdown(socket.SHUT_RDWR)
+
+    def cut(self) -> None:
+        self.up = False
+        for end in self.sockets:
+            with contextlib.suppress(OSError):
+                end.shutdown(socket.SHUT_RDWR)
+        self.sockets = []
+
+    def restore(self) -> None:
+        self.up = True
+
+
+def test_a_cut_zenoh_link_stops_no_job_and_no_command_crosses_it(tmp_path):
+    """The operator's Zenoh link cut 1 s into a job for 2 s: the loop needs no Zenoh, the job goes on
+    and completes; a pause sent during the cut gets no answer and is never run (not even once the
+    link is back); after restore the client gets the status again within a few seconds."""
+    cfg_path = daemon_config(tmp_path)
+    cfg = load_config(cfg_path)
+    link = LinkCutter(int(cfg.zenoh.endpoint.rsplit(":", 1)[1]))
+    via = load_config(cfg_path, overrides={"zenoh": {"endpoint": f"tcp/127.0.0.1:{link.port}"}})
+    job = short_job(tmp_path)
+    daemon = _spawn(tmp_path, "gateway", [*RUN, str(cfg_path)])
+    try:
+        with DaemonClient(via) as client:
+            _wait_ready(client, daemon)
+            job_id = client.command("start", path=job)["job"]
+            wait_status(client, lambda s: s.state == "RUNNING", daemon=daemon)
+            time.sleep(1.0)
+            link.cut()
+            with pytest.raises(DaemonError, match="no answer"):
+                client.command("pause", timeout=1.0)
+            with pytest.raises(DaemonError, match="nothing published"):
+                client.next_status(timeout=0.5)
+            time.sleep(0.5)
+            link.restore()
+            restored = time.monotonic()
+            back = wait_status(client, lambda s: True, timeout=20.0, daemon=daemon)
+            print(f"Zenoh link restored: status again after {time.monotonic() - restored:.1f} s")
+            done = wait_status(client, lambda s: s.job.id == job_id and s.state != "RUNNING", daemon=daemon)
+            assert done.state == "IDLE" and done.job.state == "completed", (done.state, done.fault)
+            assert back.job.id == job_id and client.command("status")["state"] == "IDLE"
+    finally:
+        _stop(daemon)
+    assert daemon.returncode == 0
+    _, _, events = read_record(latest_record(tmp_path / "runs"))
+    states = [e["new"] for e in events if e["kind"] == "state"]
+    assert "PAUSING" not in states and "FAULT" not in states
+    assert not [e for e in events if e["kind"] == "command" and e["verb"] == "pause"]
