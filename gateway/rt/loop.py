@@ -772,7 +772,10 @@ class RtLoop:
 
         path, q_path, q_now = self.submit(where)
         rejoin = None
-        if any(abs(a - b) > t for a, b, t in zip(q_now, q_path, self.end_tol)):
+        # off the paused point by more than one cycle at vmax: going on from there would be a step
+        # the drive refuses (EMCY 0x8400), whatever end_tol allows
+        tol = [min(e, v) for e, v in zip(self.end_tol, self._vmax_per_cycle())]
+        if any(abs(a - b) > t for a, b, t in zip(q_now, q_path, tol)):
             move = plan_joint_move(self.platform, q_now, q_path, self.cycle_s)  # planned outside the cycle
             rejoin = Playback(move, self.cycle_s, name="rejoin")
 

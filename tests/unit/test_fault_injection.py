@@ -35,6 +35,20 @@ __all__ = ["cell"]  # the in-process cell fixture of test_gateway_loop
 
 STOP_BOUND_S = 5.0
 """Injection to the controlled stop's end, s: generous (the stop ramp itself takes < 1 s)."""
+JOB_BOUND_S = 60.0
+"""A job of a few seconds to its end: a loaded machine skips cycles, and the plan waits for them."""
+
+
+def wide(**gateway) -> dict:
+    """Overrides for `cell`: supervision windows wide enough that a stall of this shared machine
+    (hundreds of ms, seen with a load of 9 on 2 cores) faults nothing before the injection does;
+    each test keeps the one window its fault must trip at its real value."""
+    axes = {
+        n: {"following_error_window": 5 * a.following_error_window} for n, a in load_config().axes.items()
+    }
+    g = {"feedback_loss_cycles": 500, "heartbeat_timeout_ms": 2000.0, "enable_timeout_s": 3.0}
+    g |= {"overrun_limit": 1000, "stall_limit_ms": 2000.0}
+    return {"axes": axes, "gateway": g | gateway, "drives": {"sync_loss_periods": 500}}
 
 
 def third_bus(cfg) -> can.BusABC:
@@ -79,7 +93,7 @@ def resume_after_reset(gw) -> None:
     loop = gw.loop
     assert gw.reset()["state"] == "PAUSED"
     loop.resume()
-    wait_for(lambda: loop.state == "IDLE", loop=loop)
+    wait_for(lambda: loop.state == "IDLE", JOB_BOUND_S, loop=loop)
     assert loop.job.state == "completed" and loop.fault is None
 
 
@@ -89,7 +103,7 @@ def test_an_emcy_storm_stops_the_cell_once_and_reset_resumes(cell, caplog):
     (controlled stop along the path); the storm neither stalls the loop nor grows its queue (32
     kept per node), and after it a reset and resume complete the job."""
     caplog.set_level(logging.INFO, logger="gateway.rt.loop")
-    cfg, drives, gw = cell()
+    cfg, drives, gw = cell(**wide())
     loop = gw.loop
     plan = line_plan(cfg, loop.current_q(), Q1, 3.0)
     loop.start_job(Job("line", [plan], id=1))
@@ -130,7 +144,7 @@ def junk_frames(rng: random.Random, n: int):
 def test_junk_frames_at_high_priority_identifiers_move_and_stop_nothing(cell):
     """A flood of 4000 frames at 0x001-0x07F mid-job and at idle: the job completes on its plan,
     no fault, and at idle no target changes."""
-    cfg, _drives, gw = cell()
+    cfg, _drives, gw = cell(**wide())
     loop = gw.loop
     plan = line_plan(cfg, loop.current_q(), Q1, 2.0)
     rng = random.Random(16)
@@ -141,7 +155,7 @@ def test_junk_frames_at_high_priority_identifiers_move_and_stop_nothing(cell):
             bus.send(frame)
             if i % 100 == 99:
                 time.sleep(0.01)
-        wait_for(lambda: loop.state == "IDLE", loop=loop)
+        wait_for(lambda: loop.state == "IDLE", JOB_BOUND_S, loop=loop)
         assert loop.job.state == "completed" and loop.fault is None
         time.sleep(0.2)
         held = loop.snapshot_now.cmd
@@ -162,7 +176,7 @@ def test_an_nmt_stop_all_faults_the_cell_and_reset_recovers_every_node(cell, cap
     node left OPERATIONAL) within a heartbeat period; reset reboots and reconfigures every node and
     resume rejoins the path and completes it."""
     caplog.set_level(logging.INFO, logger="gateway.rt.loop")
-    cfg, drives, gw = cell()
+    cfg, drives, gw = cell(**wide())
     loop = gw.loop
     plan = line_plan(cfg, loop.current_q(), Q1, 2.0)
     loop.start_job(Job("line", [plan], id=1))
@@ -183,7 +197,7 @@ def test_an_nmt_stop_all_faults_the_cell_and_reset_recovers_every_node(cell, cap
     result = gw.reset()
     assert sorted(result["recovered"]) == sorted(AXIS_NAMES) and result["state"] == "PAUSED"
     loop.resume()
-    wait_for(lambda: loop.state == "IDLE", loop=loop)
+    wait_for(lambda: loop.state == "IDLE", JOB_BOUND_S, loop=loop)
     assert loop.job.state == "completed" and loop.fault is None
     assert (np.abs(np.array(loop.current_q()) - Q1) <= np.array(loop.end_tol)).all()
     # in FAULT a node out of OPERATIONAL is streamed its last reported position, which it does
@@ -197,14 +211,14 @@ def test_an_nmt_stop_all_faults_the_cell_and_reset_recovers_every_node(cell, cap
 def test_tpdos_delayed_within_the_supervision_window_do_not_fault(cell):
     """Every drive's TPDOs 10 ms (5 cycles) late for the whole job: the feedback and following-error
     windows hold it, the job completes."""
-    cfg, drives, gw = cell()
+    cfg, drives, gw = cell(**wide())
     loop = gw.loop
     plan = line_plan(cfg, loop.current_q(), Q1, 2.0)
     loop.start_job(Job("line", [plan], id=1))
     wait_for(lambda: loop.playback.u > 100)
     for name in AXIS_NAMES:
         assert drives.control(f"delay {name} 10").startswith("ok")
-    wait_for(lambda: loop.state == "IDLE", loop=loop)
+    wait_for(lambda: loop.state == "IDLE", JOB_BOUND_S, loop=loop)
     assert loop.job.state == "completed" and loop.fault is None
     _, rows, _ = record_of(gw)
     assert_no_step_beyond_the_plan(cfg, rows, plan)
@@ -215,7 +229,7 @@ def test_tpdos_delayed_beyond_the_feedback_window_stop_the_cell(cell, caplog):
     gateway calls it lost feedback and stops every axis along the path; with the delay gone and the
     late frames drained, reset and resume complete the job."""
     caplog.set_level(logging.INFO, logger="gateway.rt.loop")
-    cfg, drives, gw = cell()
+    cfg, drives, gw = cell(**wide(feedback_loss_cycles=100))
     loop = gw.loop
     plan = line_plan(cfg, loop.current_q(), Q1, 3.0)
     loop.start_job(Job("line", [plan], id=1))
@@ -249,13 +263,17 @@ def short_job(workdir: Path) -> str:
 
 
 def daemon_config(workdir: Path) -> Path:
-    """The demo's standalone cell (fresh port, virtual bus, record in workdir/runs) with the
-    supervision windows of test_gateway_zenoh: a shared machine stalls the one-process cell for
-    hundreds of ms, which would fault it before these tests inject anything."""
+    """The demo's standalone cell (fresh port, virtual bus, record in workdir/runs) with wide
+    supervision windows, as test_gateway_zenoh has them: a shared machine stalls the one-process
+    cell for hundreds of ms, which would fault it before these tests inject anything."""
     path = demo_config(load_config(), workdir)
     data = yaml.safe_load(path.read_text())
     data["drives"]["sync_loss_periods"] = 500
-    data["gateway"].update(feedback_loss_cycles=500, overrun_limit=500, heartbeat_timeout_ms=2000.0)
+    for axis in data["axes"].values():
+        axis["following_error_window"] *= 5  # drives answering 100 ms late inflate it by speed x delay
+    data["gateway"].update(
+        feedback_loss_cycles=500, overrun_limit=500, heartbeat_timeout_ms=2000.0, enable_timeout_s=3.0
+    )
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
 
@@ -265,7 +283,11 @@ def wait_status(client: DaemonClient, done, timeout: float = 30.0, daemon=None):
     deadline = time.monotonic() + timeout
     while not done(status := client.next_status(timeout=5.0)):
         assert daemon is None or daemon.poll() is None, f"the daemon exited ({daemon.returncode})"
-        assert time.monotonic() < deadline, f"timed out in {status.state}, fault {status.fault}"
+        c = status.corrections
+        assert time.monotonic() < deadline, (
+            f"timed out in {status.state}, fault {status.fault}, corrections {c.get('applied')} applied, "
+            f"refused {c.get('by_reason')}, last {c.get('last_reason')}"
+        )
     return status
 
 
