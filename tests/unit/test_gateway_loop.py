@@ -147,6 +147,7 @@ def test_job_ends_at_plan_end_and_record_stays_within_limits(cell):
     assert loop.job.state == "completed"
     tol = np.array(loop.end_tol)
     assert (np.abs(np.array(loop.current_q()) - Q1) <= tol).all()  # stated tolerance: end_tolerance x window
+    loop.flush_events()  # the job_end event is on its way to the writer thread
     gw.record.flush()
     header, rows, events = read_record(gw.record.path)
     cpu = np.array(header["counts_per_unit"])
