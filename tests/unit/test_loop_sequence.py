@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from cellgate.demo.simtime import FEEDBACK_WAIT_S
 from drives.driveset import DriveSet
 from gateway.config import AXIS_NAMES, load_config
 from gateway.daemon import Gateway
@@ -77,7 +78,7 @@ def cell(tmp_path):
     clock = SteppedClock()
     drives = DriveSet(cfg, can.Bus(interface="virtual", channel=channel)).start(clock=False)
     gw = Gateway(cfg, bus=can.Bus(interface="virtual", channel=channel), clock=clock, record_dir=tmp_path)
-    gw.loop.feedback_wait_s = 5.0
+    gw.loop.feedback_wait_s = FEEDBACK_WAIT_S
     try:
         gw.configure()
         gw.activate()

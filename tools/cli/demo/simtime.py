@@ -58,6 +58,11 @@ VISION_LATENCY_S = {"ellipse": 0.10, "lowrank": 0.10, "track": 0.012, "none": 0.
 """Capture to publication per stage, s: medians of tools/bench/vision.py (full solve ~100 ms,
 tracking ~9 ms) plus a few ms of transport."""
 TICK_NS = 20_000_000
+FEEDBACK_WAIT_S = 60.0
+"""How long (wall clock) a cycle waits for the drives' answers to its SYNC: on a stepped clock the
+loop goes on only once they answered. At 5 s a loaded machine once starved the drives' thread past
+it, and trial 15 of 50 faulted on a following error that was no more than stale feedback (its rerun
+landed at 0.067 mm)."""
 CAMERA_RATE_HZ = 2.0
 """The simulated camera's frame rate (a real one gives 10-30 Hz; here each simulated frame costs
 tens of ms of rendering and measuring)."""
@@ -168,7 +173,7 @@ def run_sim(
         clock = SteppedClock()
         drives = DriveSet(cfg, can.Bus(interface="virtual", channel=cfg.can.channel)).start(clock=False)
         gw = Gateway(cfg, bus=can.Bus(interface="virtual", channel=cfg.can.channel), clock=clock)
-        gw.loop.feedback_wait_s = 5.0  # the drives answer every SYNC before the loop goes on
+        gw.loop.feedback_wait_s = FEEDBACK_WAIT_S
         camera = SimCamera(cfg, gw, clock, plant, seed, corrected)
         clock.on_tick = camera.on_tick
         gw.normals = _lasers(cfg, gw, plant)
