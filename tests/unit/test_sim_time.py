@@ -34,3 +34,15 @@ def test_the_closed_loop_lands_over_five_errors_and_a_run_repeats_exactly(capsys
     for key in ("final_position_error_mm", "final_angle_error_deg", "corrections", "final_alignment"):
         assert json.dumps(again[key], sort_keys=True) == json.dumps(first[key], sort_keys=True), key
     assert again["limit_violations"] == 0 and not again["paused"]
+
+
+def test_the_final_alignment_at_rest_lands_what_the_path_did_not_correct():
+    """No correction along the path (its thresholds out of reach): the final alignment alone,
+    dwelling and moving at rest, brings the engine from millimetres to within final_mm."""
+    cfg = load_config(overrides={"correction": {"threshold_mm": 1000.0, "threshold_deg": 100.0}})
+    run = run_sim(cfg, CalibrationError(), corrected=True, seed=3, log=lambda _m: None)
+    final = run["final_alignment"]
+    assert run["corrections"] == 0 and run["job"] == "completed", run["fault"]
+    assert final["state"] == "done" and 1 <= final["moves"] <= cfg.correction.final_max_moves, final
+    assert run["final_position_error_mm"] <= 0.5 and run["final_angle_error_deg"] <= 0.05
+    assert run["limit_violations"] == 0
