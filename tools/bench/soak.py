@@ -55,9 +55,10 @@ import numpy as np
 from cellgate import netns
 from cellgate.demo import error_args, error_of
 from cellgate.demo.cell import _spawn, _stop, _wait_job, _wait_ready, demo_config
+from cellgate.demo.follow import StatusFollower
 from cellgate.demo.plant import CellPlant
 from gateway.canbus import foreign_interfaces
-from gateway.config import AXIS_NAMES, load_config
+from gateway.config import load_config
 from gateway.daemon.client import DaemonClient, DaemonError
 from gateway.messaging import encode
 from gateway.messaging.vision import PoseSigma, VisionPose
@@ -83,33 +84,26 @@ class PoseFeed:
         self.sigma = PoseSigma(position_mm=[sigma_mm] * 3, rpy_deg=[None, sigma_deg, sigma_deg])
         self.rng = np.random.default_rng(seed)
         self.published = 0
-        self._latest = None
         self._stop = threading.Event()
-        self._status = client.watch_status(self._on_status)
+        self._follower = StatusFollower(client.session, client.keys.cell_id, plant.platform.joints)
         self._pub = client.session.declare_publisher(client.keys.vision_pose)
         self._thread = threading.Thread(target=self._run, name="pose-feed", daemon=True)
         self._thread.start()
 
-    def _on_status(self, status) -> None:
-        self._latest = status
-
     def _run(self) -> None:
         stamp = None
         while not self._stop.wait(self.period):
-            status = self._latest
-            if status is None or status.actual_stamp is None or status.actual_stamp == stamp:
+            seen = self._follower.next(0.5)
+            if seen is None or seen[1] == stamp:
                 continue  # no new feedback: a repeated stamp would be refused as a replay
-            stamp = status.actual_stamp
-            q = self.plant.platform.joints.from_counts(
-                np.array([status.axes[n].actual_counts for n in AXIS_NAMES])
-            )
+            q, stamp = seen
             x, y, z, _roll, pitch, yaw = self.plant.target_in_B(q)
-            seen = np.array([x, y, z, pitch, yaw]) + self.rng.normal(0.0, self.noise)
+            noisy = np.array([x, y, z, pitch, yaw]) + self.rng.normal(0.0, self.noise)
             pose = VisionPose(
                 stamp=stamp,
                 seq=self.published,
-                position_mm=seen[:3].tolist(),
-                rpy_deg=[None, *seen[3:].tolist()],
+                position_mm=noisy[:3].tolist(),
+                rpy_deg=[None, *noisy[3:].tolist()],
                 valid=True,
                 stage="track",
                 latency_ms=1e3 * (time.time() - stamp),
@@ -122,7 +116,7 @@ class PoseFeed:
         self._stop.set()
         self._thread.join()
         self._pub.undeclare()
-        self._status.undeclare()
+        self._follower.close()
 
 
 class RssSampler:
