@@ -62,11 +62,23 @@ def error_params(E: np.ndarray) -> np.ndarray:
 
 def predict(x: np.ndarray, Binv_A_p: np.ndarray) -> np.ndarray:
     """Predicted measurements (N, 5) for parameters x of poses B_cal = A_T_B^-1 A_p (N, 4, 4)."""
-    B_m = np.linalg.inv(error_transform(x)) @ Binv_A_p
-    d = B_m[:, :3, 0]
+    return predict_many(np.asarray(x, float)[None], Binv_A_p)[0]
+
+
+def predict_many(X: np.ndarray, Binv_A_p: np.ndarray) -> np.ndarray:
+    """predict for K parameter vectors X (K, 5) at once: (K, N, 5). One call, whatever K: the fit's
+    cost is the calls' overhead, not N, and the daemon fuses poses beside the real-time loop."""
+    n = len(Binv_A_p)
+    R_T = Rotation.from_euler("ZY", X[:, [4, 3]], degrees=True).as_matrix().transpose(0, 2, 1)
+    # only the target's axis (column 0) and centre (column 3) of E^-1 B_cal are measured: one
+    # (K, 3, 3) @ (3, 2N) product instead of K * N 4x4 products
+    V = np.concatenate([Binv_A_p[:, :3, 0], Binv_A_p[:, :3, 3]]).T
+    M = R_T @ V
+    d = M[:, :, :n]
+    centre = M[:, :, n:] - (R_T @ X[:, :3, None])
     pitch = np.degrees(-np.arcsin(np.clip(d[:, 2], -1.0, 1.0)))
     yaw = np.degrees(np.arctan2(d[:, 1], d[:, 0]))
-    return np.column_stack([B_m[:, :3, 3], pitch, yaw])
+    return np.concatenate([centre.transpose(0, 2, 1), pitch[..., None], yaw[..., None]], axis=-1)
 
 
 def residual(z: np.ndarray, predicted: np.ndarray) -> np.ndarray:
@@ -91,6 +103,9 @@ class NacelleEstimator:
     P: np.ndarray | None = None
     observations: list[Observation] = field(default_factory=list)
     refused: int = 0
+    _stacked: tuple | None = field(default=None, init=False, repr=False)
+    """(B_cal (N, 4, 4), z, sigma) of `observations`, kept row for row with them: stacking the list
+    again on every pose cost a third of a fit at a job's 600 poses."""
 
     @classmethod
     def for_config(cls, A_T_B: np.ndarray, correction_cfg) -> NacelleEstimator:
@@ -118,8 +133,9 @@ class NacelleEstimator:
     def nis(self, obs: Observation) -> float:
         """Normalized innovation squared of `obs` against the current estimate."""
         B = self.B_inv @ obs.A_p
-        r = residual(obs.z, predict(self.x, B[None])[0])
-        H = self._jacobian(self.x, B[None])[0]
+        predicted, H = self._model(self.x, B[None])
+        r = residual(obs.z, predicted[0])
+        H = H[0]
         S = H @ self.P @ H.T + np.diag(obs.sigma**2)
         return float(r @ np.linalg.solve(S, r))
 
@@ -133,6 +149,9 @@ class NacelleEstimator:
                 self.refused += 1
                 return f"outlier: innovation chi2 {d2:.1f} > {self.gate:.1f} against the nacelle estimate"
         self.observations.append(obs)
+        if self._stacked is not None:
+            row = (self.B_inv @ obs.A_p, obs.z, obs.sigma)
+            self._stacked = tuple(np.concatenate([a, r[None]]) for a, r in zip(self._stacked, row))
         self._fit()
         dropped = self._drop_outliers()
         if not any(o is obs for o in self.observations):
@@ -150,14 +169,18 @@ class NacelleEstimator:
             if d2[worst] <= self.gate:
                 break
             del self.observations[worst]
+            self._stacked = tuple(np.delete(a, worst, axis=0) for a in self._stacked)
             self.refused += 1
             reason = f"outlier: chi2 {d2[worst]:.1f} > {self.gate:.1f} against the fit of the others"
             self._fit()
         return reason
 
     def _arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        B = self.B_inv @ np.stack([o.A_p for o in self.observations])
-        return B, np.stack([o.z for o in self.observations]), np.stack([o.sigma for o in self.observations])
+        if self._stacked is None:
+            obs = self.observations
+            B = self.B_inv @ np.stack([o.A_p for o in obs])
+            self._stacked = B, np.stack([o.z for o in obs]), np.stack([o.sigma for o in obs])
+        return self._stacked
 
     def _fit(self, iterations: int = 4) -> None:
         B, z, sig = self._arrays()
@@ -165,8 +188,9 @@ class NacelleEstimator:
         w = 1.0 / sig.reshape(-1)
         prior_w = 1.0 / self.prior_sigma
         for _ in range(iterations):
-            r = (residual(z, predict(x, B))).reshape(-1) * w
-            J = self._jacobian(x, B).reshape(-1, DOF) * w[:, None]
+            predicted, J = self._model(x, B)
+            r = residual(z, predicted).reshape(-1) * w
+            J = J.reshape(-1, DOF) * w[:, None]
             A = J.T @ J + np.diag(prior_w**2)
             g = J.T @ r + prior_w**2 * x
             step = np.linalg.solve(A, g)
@@ -174,18 +198,17 @@ class NacelleEstimator:
             if np.abs(step).max() < 1e-9:
                 break
         self.x = x
-        J = self._jacobian(x, B).reshape(-1, DOF) * w[:, None]
+        J = self._model(x, B)[1].reshape(-1, DOF) * w[:, None]
         self.P = np.linalg.inv(J.T @ J + np.diag(prior_w**2))
 
     @staticmethod
-    def _jacobian(x: np.ndarray, B: np.ndarray, h: float = 1e-6) -> np.ndarray:
-        """d predict / d x, (N, 5, 5), by central differences (the model is smooth and tiny)."""
-        J = np.empty((len(B), DOF, DOF))
-        for k in range(DOF):
-            e = np.zeros(DOF)
-            e[k] = h
-            J[:, :, k] = residual(predict(x - e, B), predict(x + e, B)) / (2 * h)
-        return J
+    def _model(x: np.ndarray, B: np.ndarray, h: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+        """(predict (N, 5), d predict / d x (N, 5, 5) by central differences: the model is smooth
+        and tiny) in one batched evaluation."""
+        steps = h * np.eye(DOF)
+        out = predict_many(np.vstack([x, x - steps, x + steps]), B)
+        J = residual(out[1 : DOF + 1], out[DOF + 1 :]) / (2 * h)  # (5, N, 5): k, n, component
+        return out[0], J.transpose(1, 2, 0)
 
 
 def default_sigma(range_mm: float) -> np.ndarray:
