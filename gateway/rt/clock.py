@@ -41,9 +41,9 @@ class MonotonicClock:
     p99 here); the last `spin_ns` are burnt on the CPU to hit the deadline within a microsecond.
 
     Other Python threads of the process (Zenoh callbacks, workers, simulated drives) would take the GIL
-    during the spin: from the spin's start until `release()` (called right after the SYNC) the
-    interpreter's switch interval is raised to `hold_s`, so the spinning thread keeps the GIL
-    through its deadline; `release()` restores `switch_s` for the rest of the cycle.
+    during the spin: from the spin's start until `release()` (called right before the SYNC is
+    sent) the interpreter's switch interval is raised to `hold_s`, so the spinning thread keeps the
+    GIL through its deadline; `release()` restores `switch_s` for the rest of the cycle.
     """
 
     stepped = False

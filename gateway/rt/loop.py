@@ -440,9 +440,13 @@ class RtLoop:
             late = written > deadline
             clock.sleep_until(deadline)
             sent = clock.now_ns()  # the frame is handed to the bus now
+            # the switch interval back before the SYNC's send: the send gives up the GIL, and
+            # taking it back waits one interval, which at the spin's hold_s (5 ms) was a cycle and
+            # more whenever another thread (a pose fused, a status encoded) wanted the GIL; threads
+            # already waiting wait out the hold, so the send itself is not delayed
+            clock.release()
             master.sync()
             sync_stamp = clock.stamp()
-            clock.release()
             if self._last_sync_ns is not None and sent - self._last_sync_ns - self.period_ns > self.stall_ns:
                 stall = sent - self._last_sync_ns - self.period_ns
             self._last_sync_ns = sent
