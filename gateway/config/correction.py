@@ -30,6 +30,12 @@ class CorrectionConfig(Section):
     max_age_s: PositiveFloat = Field(
         0.5, description="Measurements older than this (by their stamp) are rejected as stale, s."
     )
+    silence_s: PositiveFloat = Field(
+        2.0,
+        description="No vision pose for this long while a job runs is logged and recorded once "
+        "(`vision_silent`): the job goes on, on the estimate it has, and no correction is made without "
+        "new poses, s.",
+    )
     max_future_s: PositiveFloat = Field(
         0.05, description="Measurements stamped further than this after now are rejected (clock trouble), s."
     )

@@ -82,18 +82,29 @@ class Corrector:
         self.final: dict | None = None
         self._lock = threading.Lock()
         self._job_id: int | None = None
+        self._job_seen = 0.0
+        """`now` when the job was first seen."""
         self._plans: list[tuple[object, float]] = []
         """(plan, time its sample 0 was commanded) of the job, oldest first."""
         self._rest: tuple[np.ndarray, float] | None = None
         """(commanded target pose at rest, since when) while the loop holds."""
         self._path_plan = None
         """The newest plan of the job's path (its last phase), with the corrections it carries."""
+        self.last_pose_at: float | None = None
+        """`now` of the newest pose handed to handle(), valid or not (the caller's clock)."""
+        self.silent = False
+        """No pose for correction.silence_s while a job runs (logged and recorded once)."""
 
     # -- entry points -----------------------------------------------------------------------------
     def handle(self, message: dict, now: float) -> None:
         """One vision pose (a decoded `cell/<id>/vision/pose` payload as a dict) at time `now`."""
         with self._lock:
             self._track(now)
+            self.last_pose_at = now
+            if self.silent:
+                self.silent = False
+                log.info("vision poses again")
+                self.loop.event("vision_back")
             try:
                 m = Measurement.from_message(message)
             except ValueError as exc:
@@ -131,6 +142,7 @@ class Corrector:
         """Job tracking and the final alignment's steps (call a few times a second, or every cycle)."""
         with self._lock:
             self._track(now)
+            self._watch_silence(now)
             self._final_step(now)
 
     def status(self) -> dict:
@@ -148,6 +160,8 @@ class Corrector:
                     "trusted": est.trusted,
                 }
             out["final"] = dict(self.final) if self.final else None
+            out["last_pose_at"] = self.last_pose_at
+            out["silent"] = self.silent
             return out
 
     def refuse(self, kind: str, reason: str) -> None:
@@ -168,7 +182,7 @@ class Corrector:
         snap = self.loop.snapshot_now
         job = snap.job
         if job is not None and job.id != self._job_id:
-            self._job_id = job.id
+            self._job_id, self._job_seen, self.silent = job.id, now, False
             self.estimator = NacelleEstimator.for_config(self.A_T_B, self.cfg.correction)
             self._plans, self._rest, self.final, self._path_plan = [], None, None, None
         pb = snap.playback
@@ -183,6 +197,19 @@ class Corrector:
         elif snap.state == S.IDLE and self._rest is None:
             q = [c / p for c, p in zip(snap.cmd, self.loop.cpu)]
             self._rest = (pose_transforms(self.gw.platform.forward(np.array(q))), now)
+
+    def _watch_silence(self, now: float) -> None:
+        """A vision service that dies or hangs mid-job stops the poses, not the job: say so once."""
+        job = self.loop.snapshot_now.job
+        if self.silent or job is None or job.id != self._job_id or job.state not in ("running", "settling"):
+            return
+        since = self._job_seen if self.last_pose_at is None else max(self.last_pose_at, self._job_seen)
+        if now - since > self.cfg.correction.silence_s:
+            self.silent = True
+            age = None if self.last_pose_at is None else round(now - self.last_pose_at, 3)
+            fields = {"last_pose_s_ago": age, "job": job.id, "corrections": self.counts["applied"]}
+            log.warning("no vision pose: the job goes on, on the estimate it has", extra={"fields": fields})
+            self.loop.event("vision_silent", **fields)
 
     def _seen_at(self, stamp: float) -> tuple[np.ndarray | None, np.ndarray]:
         """(the target pose the axes really had at `stamp` (4x4, A), the correction the plan then

@@ -9,7 +9,9 @@ GatewayStatus (published at gateway.status_hz):
   job: JobStatus or null;
   pose: planned target pose in A [x, y, z mm, pitch, yaw deg] (null entries before any plan);
   correction: active correction [dx, dy, dz mm, rx, ry, rz rotation vector deg];
-  corrections: {applied, rejected, last_reason}; cycle: {period_ms, count, jitter_us {p50, p99, max},
+  corrections: {applied, rejected, invalid, replayed, skipped, fused, last_reason, by_reason,
+  estimate, final, last_pose_at (when the newest pose came, epoch s), silent (none for
+  correction.silence_s while a job runs)}; cycle: {period_ms, count, jitter_us {p50, p99, max},
   busy_us, late, missed, overruns, cpu_share}.
 
 Command requests (query payload, JSON; an empty payload means `{}` for verbs without arguments),

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 import yaml
 
-from cellgate.demo.cell import _spawn, _stop, _wait_ready, demo_config
+from cellgate.demo.cell import _spawn, _stop, _wait_job, _wait_ready, demo_config
 from gateway.config import AXIS_NAMES, load_config
 from gateway.daemon.client import DaemonClient, DaemonError
 from gateway.record import STATES, latest_record, read_record
@@ -341,6 +341,48 @@ def test_sigkill_mid_job_keeps_the_record_and_a_restart_runs_a_job(tmp_path):
         _stop(again)
     assert again.returncode == 0
     assert latest_record(tmp_path / "runs") != first and read_record(first)[1].shape == rows.shape
+
+
+def test_the_vision_service_killed_mid_job_stops_the_corrections_not_the_job(tmp_path):
+    """The vision service (cellgate.demo.pose_feed: poses of the plant at 10 Hz on Zenoh, as a
+    process) SIGKILLed once a correction has been made: the job and its final alignment complete
+    on the estimate they have; no pose is fused and no correction made after the kill (nothing moves
+    on data that no longer comes); the status and the record say that the vision went silent,
+    correction.silence_s after its last pose."""
+    cfg_path = daemon_config(tmp_path)
+    cfg = load_config(cfg_path)
+    daemon = _spawn(tmp_path, "gateway", [*RUN, str(cfg_path)])
+    feed = None
+    try:
+        with DaemonClient(cfg) as client:
+            _wait_ready(client, daemon)
+            feed = _spawn(tmp_path, "vision", ["cellgate.demo.pose_feed", "--config", str(cfg_path)])
+            wait_status(client, lambda s: s.corrections["last_pose_at"] is not None, daemon=daemon)
+            job_id = client.command("start")["job"]
+            wait_status(client, lambda s: s.corrections["applied"] >= 1, timeout=90.0, daemon=daemon)
+            feed.kill()
+            feed.wait(10)
+            killed = time.time()
+            time.sleep(1.0)  # the poses on their way are in, and a status published after them
+            after = client.next_status().corrections
+            assert after["last_pose_at"] < killed
+            end = _wait_job(client, job_id, 180.0, lambda _message: None)
+    finally:
+        if feed is not None:
+            _stop(feed)
+        _stop(daemon)
+    c = end.corrections
+    assert end.fault is None and end.job.state == "completed"
+    assert c["final"]["state"] == "done", c["final"]
+    assert (c["fused"], c["applied"]) == (after["fused"], after["applied"]) and c["silent"]
+    _, rows, events = read_record(latest_record(tmp_path / "runs"))
+    silent = [e for e in events if e["kind"] == "vision_silent"]
+    assert len(silent) == 1 and silent[0]["job"] == job_id
+    since_kill = silent[0]["wall"] - killed
+    print(f"vision killed: vision_silent {since_kill:.2f} s after the kill")
+    assert 0.0 < since_kill < cfg.correction.silence_s + 2.0
+    assert not [e for e in events if e["kind"] == "correction" and e["wall"] > killed]
+    assert_within_vmax(cfg, rows)
 
 
 class LinkCutter:

@@ -4,18 +4,19 @@
         [--cyclictest-s S] [--rss-every S] [--drives daemon|process] [--seed S] [--config CFG]
         [--keep DIR]
 
-The daemon (`cellgate run --sim-drives`: the simulated drives inside it, on the virtual bus) runs
-as a process of its own, with a config made as the demo makes it (cellgate.demo.cell.demo_config:
-a free loopback port, the run record in a temporary directory) at a 2 ms cycle. `--drives process`
-puts the drives in a `cellgate drives` process of their own on udp_multicast instead, as the demo's
-`--drives process` does (the benchmark re-executes itself in a loopback-only network namespace,
-cellgate.netns): then they do not share the daemon's interpreter. This process
+The daemon (`cellgate run`) runs as a process of its own, with a config made as the demo makes it
+(cellgate.demo.cell.demo_config: a free loopback port, the run record in a temporary directory) at
+a 2 ms cycle, and the simulated drives in a `cellgate drives` process of their own on udp_multicast,
+as the demo runs them (the benchmark re-executes itself in a loopback-only network namespace,
+cellgate.netns). `--drives daemon` puts them inside the daemon (`--sim-drives`, the virtual bus):
+they then share its interpreter (on this 2-core machine, commit 235786a, both jobs of a minute
+faulted that way: the drives answered late, and the following error grew past its window). This process
 starts the default job again as soon as the last one has ended and its final alignment at rest is
 done, for N seconds (default 3600; the job running at the end is let finish), while a synthetic
-camera publishes vision poses on cell/<id>/vision/pose at H Hz: the true target pose
-(cellgate.demo.plant.CellPlant, off by the demo's calibration error) at the axes' actual positions
-of the newest status, plus Gaussian noise of the stated sigma, stamped with the status's
-actual_stamp. No image is rendered: the soak measures the gateway, not the renderer. A fault is
+camera (cellgate.demo.pose_feed.PoseFeed) publishes vision poses on cell/<id>/vision/pose at H Hz:
+the true target pose (off by the demo's calibration error) at the axes' actual positions of the
+newest status, plus Gaussian noise of the stated sigma, stamped with the status's actual_stamp. No
+image is rendered: the soak measures the gateway, not the renderer. A fault is
 reset and the soak goes on.
 
 Prints one JSON object:
@@ -55,13 +56,11 @@ import numpy as np
 from cellgate import netns
 from cellgate.demo import error_args, error_of
 from cellgate.demo.cell import _spawn, _stop, _wait_job, _wait_ready, demo_config
-from cellgate.demo.follow import StatusFollower
 from cellgate.demo.plant import CellPlant
+from cellgate.demo.pose_feed import PoseFeed
 from gateway.canbus import foreign_interfaces
 from gateway.config import load_config
 from gateway.daemon.client import DaemonClient, DaemonError
-from gateway.messaging import encode
-from gateway.messaging.vision import PoseSigma, VisionPose
 from gateway.record import CYCLE_DTYPE, latest_record, read_record
 from tools.bench.rt_loop import cyclictest
 
@@ -71,52 +70,6 @@ POSE_EVENT_BYTES = 700
 the record's other events (state changes, commands, corrections) are a few dozen per job."""
 FINAL_ALIGN_S = 120.0
 """A job's time limit beyond its planned duration: the final alignment's dwell and moves."""
-
-
-class PoseFeed:
-    """The synthetic camera: the true target pose plus noise, from each new status, at `hz`."""
-
-    def __init__(
-        self, client: DaemonClient, plant: CellPlant, hz: float, sigma_mm: float, sigma_deg: float, seed
-    ):
-        self.plant, self.period = plant, 1.0 / hz
-        self.noise = np.array([sigma_mm] * 3 + [sigma_deg] * 2)
-        self.sigma = PoseSigma(position_mm=[sigma_mm] * 3, rpy_deg=[None, sigma_deg, sigma_deg])
-        self.rng = np.random.default_rng(seed)
-        self.published = 0
-        self._stop = threading.Event()
-        self._follower = StatusFollower(client.session, client.keys.cell_id, plant.platform.joints)
-        self._pub = client.session.declare_publisher(client.keys.vision_pose)
-        self._thread = threading.Thread(target=self._run, name="pose-feed", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        stamp = None
-        while not self._stop.wait(self.period):
-            seen = self._follower.next(0.5)
-            if seen is None or seen[1] == stamp:
-                continue  # no new feedback: a repeated stamp would be refused as a replay
-            q, stamp = seen
-            x, y, z, _roll, pitch, yaw = self.plant.target_in_B(q)
-            noisy = np.array([x, y, z, pitch, yaw]) + self.rng.normal(0.0, self.noise)
-            pose = VisionPose(
-                stamp=stamp,
-                seq=self.published,
-                position_mm=noisy[:3].tolist(),
-                rpy_deg=[None, *noisy[3:].tolist()],
-                valid=True,
-                stage="track",
-                latency_ms=1e3 * (time.time() - stamp),
-                sigma=self.sigma,
-            )
-            self._pub.put(encode(pose))
-            self.published += 1
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join()
-        self._pub.undeclare()
-        self._follower.close()
 
 
 class RssSampler:
@@ -251,8 +204,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--drives",
         choices=("daemon", "process"),
-        default="daemon",
-        help="simulated drives inside the daemon (default) or in a process of their own",
+        default="process",
+        help="simulated drives in a process of their own (default) or inside the daemon",
     )
     error_args(ap)
     args = ap.parse_args(argv)
@@ -283,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
             with DaemonClient(cfg) as client:
                 _wait_ready(client, daemon)
                 plant = CellPlant(cfg, error_of(args))
-                feed = PoseFeed(client, plant, args.pose_hz, args.sigma_mm, args.sigma_deg, args.seed)
+                feed = PoseFeed(client.session, plant, args.pose_hz, args.sigma_mm, args.sigma_deg, args.seed)
                 try:
                     run_jobs(client, daemon, args.seconds, runs, rss.job_end)
                 except DaemonError as exc:
