@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import random
+import signal
 import socket
 import struct
 import threading
@@ -341,6 +342,47 @@ def test_sigkill_mid_job_keeps_the_record_and_a_restart_runs_a_job(tmp_path):
         _stop(again)
     assert again.returncode == 0
     assert latest_record(tmp_path / "runs") != first and read_record(first)[1].shape == rows.shape
+
+
+def test_sigterm_mid_job_stops_along_the_path_exits_cleanly_and_a_restart_runs_a_job(tmp_path):
+    """SIGTERM to `cellgate run` 2 s into the standard job, at speed: a controlled stop of every
+    axis along the path (no step beyond vmax), the job aborted, the drives disabled, exit 0 with
+    the record complete up to the end; a new daemon on the same config runs a job."""
+    cfg_path = daemon_config(tmp_path)
+    cfg = load_config(cfg_path)
+    daemon = _spawn(tmp_path, "gateway", [*RUN, str(cfg_path)])
+    try:
+        with DaemonClient(cfg) as client:
+            _wait_ready(client, daemon)
+            client.command("start")
+            wait_status(client, lambda s: s.state == "RUNNING" and s.job.progress > 0, daemon=daemon)
+            time.sleep(2.0)
+            signalled = time.time()
+            daemon.send_signal(signal.SIGTERM)
+            assert daemon.wait(30) == 0
+            exited = time.time()
+    finally:
+        _stop(daemon)
+    _, rows, events = read_record(latest_record(tmp_path / "runs"))
+    kinds = [e["kind"] for e in events]
+    assert kinds[-1] == "deactivated", kinds[-5:]
+    assert next(e for e in events if e["kind"] == "job_end")["result"] == "aborted"
+    assert_within_vmax(cfg, rows)
+    moving = np.flatnonzero(np.abs(np.diff(rows["cmd"].astype(np.int64), axis=0)).max(axis=1) > 0)
+    stopped = next(e for e in events if e["kind"] == "deactivated")["wall"]
+    print(f"SIGTERM: at rest, disabled {stopped - signalled:.2f} s after it, exit {exited - signalled:.2f} s")
+    assert len(moving) and moving[-1] < len(rows) - 2  # the targets came to rest before the loop ended
+    again = _spawn(tmp_path, "gateway-again", [*RUN, str(cfg_path)])
+    try:
+        with DaemonClient(cfg) as client:
+            _wait_ready(client, again)
+            job_id = client.command("start", path=short_job(tmp_path))["job"]
+            done = wait_status(
+                client, lambda s: s.job is not None and s.job.id == job_id and s.state != "RUNNING"
+            )
+            assert done.state == "IDLE" and done.job.state == "completed", (done.state, done.fault)
+    finally:
+        _stop(again)
 
 
 def test_the_vision_service_killed_mid_job_stops_the_corrections_not_the_job(tmp_path):
