@@ -1,5 +1,5 @@
 """Property-based tests of every input from outside: Zenoh payloads, commands, the config, path and
-calibration files. Each bad input is refused with one line (the input's own error type), counted
+calibration files, CAN frames. Each bad input is refused with one line (the input's own error type), counted
 where a receiver counts, and never acted on; nothing else escapes (no other exception type)."""
 
 from __future__ import annotations
@@ -9,13 +9,14 @@ import math
 import time
 from types import SimpleNamespace
 
+import can
 import numpy as np
 import pytest
 import yaml
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
-from gateway.config import DEFAULT_CONFIG, ConfigError, config_from_dict, load_config
+from gateway.config import AXIS_NAMES, DEFAULT_CONFIG, ConfigError, config_from_dict, load_config
 from gateway.daemon.service import ZenohService
 from gateway.messaging import MessageError, decode
 from gateway.messaging.gateway import REQUESTS, VERBS, CommandReply, GatewayStatus
@@ -23,7 +24,11 @@ from gateway.messaging.laser import LaserNormal, LaserRaw
 from gateway.messaging.vision import CameraFrame, VisionPose, decode_frame
 from gateway.trajectory import PathError, parse_path
 from gateway.trajectory.path import read_path
+from tests.unit.test_fault_injection import wide
+from tests.unit.test_gateway_loop import cell
 from vision.laser.calibration import calibration_from_json, load_calibration
+
+__all__ = ["cell"]  # the in-process cell fixture of test_gateway_loop
 
 FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 MODELS = [
@@ -337,3 +342,62 @@ def test_a_calibration_file_of_any_bytes(tmp_path_factory, raw):
     with pytest.raises(ValueError) as exc:
         load_calibration(file)
     one_line(exc.value)
+
+
+# -- CAN frames from a stranger on the bus --------------------------------------------------------------
+TO_DRIVES = {0x000, 0x080, 0x100} | {
+    base + n for base in (0x200, 0x300, 0x400, 0x500, 0x600) for n in range(128)
+}
+"""NMT, SYNC, TIME and every RPDO and SDO request: frames to the drives, which a stranger could use to
+move them behind the gateway's back (a bus-level threat the gateway cannot see); not its input."""
+node_frames = st.builds(
+    lambda base, node: base + node,
+    st.sampled_from([0x080, 0x180, 0x280, 0x380, 0x480, 0x580, 0x700]),
+    st.integers(1, 5) | st.integers(6, 127),
+)
+can_ids = (node_frames | st.integers(1, 0x7FF)).filter(lambda i: i not in TO_DRIVES)
+
+
+@pytest.fixture
+def idle_gateway(cell):
+    """(cfg, gateway) enabled and holding at idle, one for all the examples of a test."""
+    cfg, _drives, gw = cell(**wide())
+    return cfg, gw
+
+
+def recover(gw) -> None:
+    """reset until it takes (a reset refuses while a node's faked state has not been overwritten)."""
+    deadline = time.monotonic() + 10.0
+    while True:
+        try:
+            gw.reset()
+            return
+        except (RuntimeError, TimeoutError, ValueError):
+            assert time.monotonic() < deadline, gw.loop.fault
+            time.sleep(0.2)
+
+
+@settings(FUZZ, max_examples=40)
+@given(frames=st.lists(st.tuples(can_ids, st.binary(max_size=8)), min_size=1, max_size=12))
+def test_any_frame_the_gateway_reads_moves_nothing(idle_gateway, frames):
+    """Any frame the gateway reads (EMCY, TPDO, SDO reply, heartbeat and every other identifier no
+    drive listens to), of any length, at idle: no exception leaves the cycle, the loop keeps its
+    cycle, nothing non-finite is read as a position, and the targets stay within a following window
+    of where they were; what it cannot take (a wrong TPDO, an EMCY, a heartbeat out of OPERATIONAL)
+    is a fault with one line, and a reset recovers it."""
+    cfg, gw = idle_gateway
+    loop = gw.loop
+    window = np.array([cfg.axes[n].following_error_window * cfg.axes[n].counts_per_unit for n in AXIS_NAMES])
+    before, cycle = np.array(loop.cmd), loop.cycle
+    with can.Bus(interface="virtual", channel=cfg.can.channel) as bus:
+        for can_id, data in frames:
+            bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+    time.sleep(0.1)
+    assert loop.running and loop.cycle > cycle
+    assert np.isfinite(loop.actual_q).all()
+    assert (np.abs(np.array(loop.cmd) - before) <= window).all(), (loop.cmd, before)
+    event(f"after the frames: {loop.state}")
+    if loop.state == "FAULT":
+        assert loop.fault.message and "\n" not in loop.fault.message
+        recover(gw)
+    assert loop.state == "IDLE"
