@@ -75,6 +75,23 @@ def assert_no_step_beyond_the_plan(cfg, rows, plan, taken=None) -> None:
     assert (steps <= planned).all(), dict(zip(AXIS_NAMES, (steps / planned).round(2)))
 
 
+SLIDERS_MM = 0.5
+"""Issue 16: B1 and B2 drive one scissor; through every fault their actual difference (the
+platform's pitch) stays within the plan's own deviation of it plus this much."""
+
+
+def assert_sliders_together(cfg, rows) -> None:
+    """The sliders' actual difference against the commanded one: in the rows of a fault and its stop
+    no further off than anywhere else in the run (their following lags) plus SLIDERS_MM."""
+    b1, b2 = cfg.axes["B1"].counts_per_unit, cfg.axes["B2"].counts_per_unit
+    actual = rows["actual"][:, 2] / b1 - rows["actual"][:, 3] / b2
+    cmd = rows["cmd"][:, 2] / b1 - rows["cmd"][:, 3] / b2
+    off = np.abs(actual[1:] - cmd[:-1])  # a row's actual answers the previous row's target
+    faulted = (rows["state"] == STATES.index("FAULT"))[1:]
+    own = off[~faulted].max() if (~faulted).any() else 0.0
+    assert off.max() <= own + SLIDERS_MM, (off.max(), own)
+
+
 def stop_times(events, injected_wall: float) -> tuple[float, float]:
     """(s from the injection to FAULT, s from the injection to the job paused at rest), from the
     record's events (their wall time, stamped where the loop decided)."""
@@ -129,6 +146,7 @@ def test_an_emcy_storm_stops_the_cell_once_and_reset_resumes(cell, caplog):
     print(f"EMCY storm: FAULT after {to_fault * 1e3:.0f} ms, at rest after {to_rest * 1e3:.0f} ms")
     assert to_rest < STOP_BOUND_S
     assert_no_step_beyond_the_plan(cfg, rows, plan)
+    assert_sliders_together(cfg, rows)
     assert fault_logged(caplog, "emcy")
     assert all(d.state.label == "OPERATION ENABLED" for d in drives)  # the drives never faulted
     resume_after_reset(gw)
@@ -168,6 +186,7 @@ def test_junk_frames_at_high_priority_identifiers_move_and_stop_nothing(cell):
     assert loop.state == "IDLE" and loop.fault is None and loop.snapshot_now.cmd == held
     _, rows, _ = record_of(gw)
     assert_no_step_beyond_the_plan(cfg, rows, plan)
+    assert_sliders_together(cfg, rows)
 
 
 def test_an_nmt_stop_all_faults_the_cell_and_reset_recovers_every_node(cell, caplog):
@@ -223,6 +242,7 @@ def test_tpdos_delayed_within_the_supervision_window_do_not_fault(cell):
     assert loop.job.state == "completed" and loop.fault is None
     _, rows, _ = record_of(gw)
     assert_no_step_beyond_the_plan(cfg, rows, plan)
+    assert_sliders_together(cfg, rows)
 
 
 def test_tpdos_delayed_beyond_the_feedback_window_stop_the_cell(cell, caplog):
@@ -245,6 +265,7 @@ def test_tpdos_delayed_beyond_the_feedback_window_stop_the_cell(cell, caplog):
     print(f"TPDO 500 ms late: FAULT after {to_fault * 1e3:.0f} ms, at rest after {to_rest * 1e3:.0f} ms")
     assert to_rest < STOP_BOUND_S
     assert_no_step_beyond_the_plan(cfg, rows, plan)
+    assert_sliders_together(cfg, rows)
     assert fault_logged(caplog, loop.fault.kind)
     assert drives.control("delay Y 0").startswith("ok")
     time.sleep(0.7)  # the frames still delayed arrive (old positions of an axis at rest)
