@@ -72,6 +72,9 @@ _STATUS_WINDOW = 2048
 _COMMAND_TIMEOUT_S = 5.0
 _ACTUAL_HISTORY = 1024
 _B1, _B2 = AXIS_NAMES.index("B1"), AXIS_NAMES.index("B2")
+RECORD_ONLY = frozenset({"vision_pose", "estimate"})
+"""Events kept in the run record and logged at DEBUG only: every fused pose is two of them, which at
+10 poses/s made the daemon's log (the journal) grow by 19 MB an hour."""
 
 
 class _NoLink:
@@ -274,7 +277,7 @@ class RtLoop:
             kind, t, wall, fields = self._events.popleft()
             if self.record is not None:
                 self.record.event(kind, t=t, wall=wall, **fields)
-            log.info(kind, extra={"fields": fields})
+            log.log(logging.DEBUG if kind in RECORD_ONLY else logging.INFO, kind, extra={"fields": fields})
             if self.on_event is not None:
                 self.on_event(kind, **fields)
 
