@@ -651,7 +651,7 @@ class RtLoop:
                 self.playback = job.playbacks[job.phase]
                 self.event("job_phase", job=job.name, phase=job.phase)
                 return
-            final = pb.q[-1]
+            final = pb.q[-1].tolist()
             if all(abs(a - f) <= t for a, f, t in zip(self.actual_q, final, self.end_tol)):
                 self.hold_q = list(final)
                 self.playback = None

@@ -4,7 +4,11 @@ A `Playback` walks a plan's samples at a fractional index `u` that advances by `
 cycle (scaled by cycle_s / plan.dt). Pausing, aborting or stopping on a fault ramps the rate to 0
 along a raised-cosine over a stop time long enough for every axis's deceleration limit, so the
 platform stops ON the planned path (the path is a corridor) at a recorded index, and resumes from
-there with the mirror ramp. The per-cycle work is a handful of float operations on 5-element lists.
+there with the mirror ramp. The per-cycle work is a handful of float operations on 5-element lists:
+the two samples around `u`, taken from the plan's arrays as lists each cycle. The plan is not turned
+into Python lists up front: a path of 28 500 samples would be 13 MB of small objects per playback
+(every job, every replan), and freeing them leaves the allocator's arenas fragmented, which made
+the daemon's resident memory grow from job to job.
 
 A time-scaled stop adds |q'| * ds/dt to each axis's acceleration; with the ramp time
 T = pi * |v| / amax for the fastest-stopping axis (|v| its current speed) the added term is at most
@@ -24,12 +28,11 @@ class Playback:
     def __init__(self, plan, cycle_s: float, start_index: float = 0.0, name: str = "job"):
         self.plan = plan
         self.name = name
-        self.q = np.asarray(plan.q, dtype=float).tolist()
-        self.pose = np.asarray(plan.pose, dtype=float).tolist()
+        self.q = np.asarray(plan.q, dtype=float)
+        self.pose = np.asarray(plan.pose, dtype=float)
         self.n = len(self.q)
         progress = getattr(plan, "progress", None)  # a stand-in plan may have none: the index share
-        share = np.linspace(0.0, 1.0, self.n) if progress is None else np.asarray(progress)
-        self._progress = share.tolist()
+        self._progress = np.linspace(0.0, 1.0, self.n) if progress is None else np.asarray(progress)
         self.step = cycle_s / float(plan.dt)
         self.u = float(start_index)
         self.rate = 1.0
@@ -50,7 +53,7 @@ class Playback:
     @property
     def progress(self) -> float:
         """Share of the path done (the plan's own progress: a replanned rest keeps counting on)."""
-        return self._progress[min(int(self.u), self.n - 1)]
+        return float(self._progress[min(int(self.u), self.n - 1)])
 
     def ramp_to(self, rate: float, cycles: int) -> None:
         """Ramp the playback rate from its current value to `rate` over `cycles` cycles."""
@@ -64,7 +67,7 @@ class Playback:
         i = min(int(self.u), self.n - 2) if self.n > 1 else 0
         if self.n < 2:
             return [0.0] * 5
-        a, b = self.q[i], self.q[i + 1]
+        a, b = self.q[i : i + 2].tolist()
         k = self.rate * self.step
         return [(bj - aj) * k for aj, bj in zip(a, b)]
 
@@ -83,10 +86,10 @@ class Playback:
     def sample(self, u: float) -> tuple[list[float], list[float]]:
         i = int(u)
         if i >= self.n - 1:
-            return self.q[-1], self.pose[-1]
+            return self.q[-1].tolist(), self.pose[-1].tolist()
         f = u - i
-        a, b = self.q[i], self.q[i + 1]
-        pa, pb = self.pose[i], self.pose[i + 1]
+        a, b = self.q[i : i + 2].tolist()
+        pa, pb = self.pose[i : i + 2].tolist()
         return [x + f * (y - x) for x, y in zip(a, b)], [x + f * (y - x) for x, y in zip(pa, pb)]
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from gateway.master.decode import Decoder, read_log
 from gateway.master.layout import LAYOUTS
 from gateway.messaging import MessageError
 from gateway.record import CYCLE_DTYPE, RunRecord, read_record
+from gateway.rt import motion
 from gateway.rt.motion import Playback, stop_cycles
 from gateway.trajectory import plan_joint_move
 
@@ -94,6 +96,25 @@ def test_pause_ramp_stops_on_the_path_without_a_step(cfg):
     i = int(pb.u)
     lo, hi = np.minimum(plan.q[i], plan.q[i + 1]), np.maximum(plan.q[i], plan.q[i + 1])
     assert ((qs[-1] >= lo - 1e-9) & (qs[-1] <= hi + 1e-9)).all()
+
+
+def test_a_playback_streams_from_the_plans_arrays_without_a_python_object_per_sample(cfg):
+    # the plan as lists of floats was 13 MB of small objects per job and replan (28 500 samples),
+    # whose churn left the daemon's allocator fragmented: its memory grew from job to job
+    plan, _ = _plan(cfg)
+    tracemalloc.start()
+    try:
+        pb = Playback(plan, cfg.cycle_s)
+        made = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(True, motion.__file__)])
+    finally:
+        tracemalloc.stop()
+    assert sum(t.size for t in made.traces) < plan.q.nbytes / 10
+    u = len(plan.q) / 2.5
+    q, pose = pb.sample(u)
+    i, f = int(u), u - int(u)
+    assert np.allclose(q, plan.q[i] + f * (plan.q[i + 1] - plan.q[i]))
+    assert np.allclose(pose, plan.pose[i] + f * (plan.pose[i + 1] - plan.pose[i]))
+    assert [type(v) for v in q + pose] == [float] * 10 and pb.sample(len(plan.q))[0] == plan.q[-1].tolist()
 
 
 def test_joint_move_respects_axis_limits(cfg):
