@@ -8,6 +8,8 @@ motion, drives disabled, clean exit with status 0.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import json
 import logging
 import signal
@@ -62,6 +64,19 @@ def _helpers_realtime(cfg: CellConfig, gateway: Gateway) -> None:
         set_threads_realtime(cfg.gateway.rt_priority - 1, skip={gateway.loop_thread_id})
 
 
+MMAP_THRESHOLD = 128 * 1024
+"""glibc's M_MMAP_THRESHOLD, fixed: blocks from this size up (numpy arrays of plans, replans and
+the estimator's fits) are mapped and unmapped one by one. By default the threshold rises with each
+large block freed, up to 32 MB, and such blocks then go to the heap, where long-lived small blocks
+pin them: the daemon's resident memory rose by about 20 MB over its first jobs (in-process, five
+jobs: +19.8 MB by default, +4.0 MB with the threshold fixed)."""
+
+
+def _fix_mmap_threshold() -> None:
+    with contextlib.suppress(OSError, AttributeError):  # not glibc: its own allocator's defaults
+        ctypes.CDLL(None).mallopt(-3, MMAP_THRESHOLD)  # M_MMAP_THRESHOLD
+
+
 def run_daemon(cfg: CellConfig, stop: threading.Event | None = None, drives=None) -> int:
     """Run until `stop` is set or SIGTERM/SIGINT arrives; returns the exit status.
 
@@ -69,6 +84,7 @@ def run_daemon(cfg: CellConfig, stop: threading.Event | None = None, drives=None
     whole cell on a machine without CAN); their `stop()` is called after the gateway has closed.
     """
     stop = stop or threading.Event()
+    _fix_mmap_threshold()
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
