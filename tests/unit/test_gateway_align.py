@@ -137,10 +137,14 @@ def test_abort_is_answered_at_once_while_an_align_runs(cell):
         assert time.monotonic() < deadline, "the align never started"
         time.sleep(0.002)
     sent = time.monotonic()
+    with pytest.raises(DaemonError, match=r"busy: align in progress \(abort cancels it\)"):
+        client.command("move", pose=[0.0, 0.0, 0.0, 0.0, 0.0], timeout=5.0)  # a second long command
+    refused = time.monotonic() - sent
+    sent = time.monotonic()
     reply = client.command("abort", timeout=5.0)
     took = time.monotonic() - sent
     thread.join(60.0)
-    assert took < 0.1, took
+    assert took < 0.1 and refused < 0.1, (took, refused)
     assert reply["cancelled"] == "align"
     assert "cancelled by abort" in outcome.get("error", "") or "cancelled" in str(outcome.get("result"))
     assert gw.running_command is None and gw.loop.state == "IDLE"

@@ -375,6 +375,33 @@ def test_a_stalled_loop_at_09_vmax_never_faults_a_drive(cell, cycles):
     assert late_ms >= 0.8 * cycles * cfg.cycle_ms, late_ms
 
 
+def test_a_stall_beyond_the_stall_limit_stops_every_axis_along_the_path(cell):
+    """The loop stalled for 0.4 s at 0.9 vmax, more than gateway.stall_limit_ms (250 ms): FAULT
+    `stall` (the gateway's controlled stop along the path, not a drive's fault), the job paused at a
+    recorded index; reset and resume complete it."""
+    wide = {
+        n: {"following_error_window": 50 * a.following_error_window} for n, a in load_config().axes.items()
+    }
+    cfg, _drives, gw = cell(
+        drives={"sync_loss_periods": 500, "step_tolerance": 1.5},
+        gateway={"feedback_loss_cycles": 1000, "overrun_limit": 1000, "heartbeat_timeout_ms": 3000.0},
+        axes=wide,
+    )
+    loop = gw.loop
+    loop.clock = StallingClock(lambda: loop.cycle, loop.cycle + 750, 0.4)
+    plan = fast_line(cfg, loop.current_q(), 0.9, 3.0)
+    loop.start_job(Job("fast", [plan], id=1))
+    wait_for(lambda: loop.state == "FAULT", loop=loop)
+    assert loop.fault.kind == "stall" and "stall_limit_ms 250" in loop.fault.message, loop.fault
+    wait_for(lambda: loop.job.paused_at is not None, loop=loop)
+    assert loop.job.state == "faulted" and loop.job.paused_at["index"] < len(plan.q) - 1
+    assert all(link.state == "OPERATION ENABLED" for link in gw.master.links)  # no drive faulted
+    assert gw.reset()["state"] == "PAUSED"
+    loop.resume()
+    wait_for(lambda: loop.state == "IDLE", 60.0, loop=loop)
+    assert loop.job.state == "completed" and loop.fault is None
+
+
 @pytest.mark.parametrize("faulted", ["B1", "B2"])
 def test_a_faulted_slider_stops_its_partner_at_the_planned_pitch(cell, faulted):
     """B1 and B2 drive one scissor: a fault of either one must not let the other run on and tilt
