@@ -86,6 +86,21 @@ class DriveSet:
             self._clock.start()
         return self
 
+    def take_reception(self) -> None:
+        """From now on frames reach the drives only through `pump()`, in the caller's thread (no
+        receive thread): simulated time answers every SYNC in the loop's own thread, without a
+        hand-over between threads for each frame."""
+        if self.network.notifier is not None:
+            self.network.notifier.stop(self.network.NOTIFIER_SHUTDOWN_TIMEOUT)
+            self.network.notifier = None
+
+    def pump(self) -> None:
+        """Dispatch every frame the drives' bus holds, now (after take_reception)."""
+        bus, listeners = self.bus, self.network.listeners
+        while (msg := bus.recv(0.0)) is not None:
+            for listener in listeners:
+                listener.on_message_received(msg)
+
     def stop(self) -> None:
         """Stop the clock and every producer, and release the bus (shut down only if opened here)."""
         self._stop.set()

@@ -2,8 +2,8 @@
 
 The loop only asks a clock for `now_ns()`, to `nap_until(t_ns)` (a plain sleep) and to
 `sleep_until(deadline_ns)` (to the microsecond), so host tests and `cellgate demo` can step it as
-fast as the simulated drives answer (`stepped = True` makes the loop wait for every drive's TPDO
-after each SYNC instead of for the wall clock).
+fast as the simulated drives answer (`stepped = True` makes the loop call the clock's `synced()`
+after each SYNC and wait for every drive's TPDO instead of for the wall clock).
 """
 
 from __future__ import annotations
@@ -90,6 +90,9 @@ class SteppedClock:
     def __init__(self, start_ns: int = 0, on_tick: Callable[[int], None] | None = None):
         self._now = start_ns
         self.on_tick = on_tick
+        self.on_sync: Callable[[], None] | None = None
+        """Called by the loop right after each SYNC, before it reads the answers: where simulated
+        drives that receive in the loop's thread answer it (drives.DriveSet.pump)."""
         self.epoch_ns = 0
         """stamp() counts from here: a simulation sets it at its job's start, so every stamp of a run
         is the same float however long the start-up took."""
@@ -107,6 +110,10 @@ class SteppedClock:
 
     def release(self) -> None:
         pass
+
+    def synced(self) -> None:
+        if self.on_sync is not None:
+            self.on_sync()
 
     def stamp(self) -> float:
         return (self._now - self.epoch_ns) / 1e9

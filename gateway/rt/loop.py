@@ -456,6 +456,7 @@ class RtLoop:
         self._sync_stamps[master.sync_count % _HIST] = sync_stamp
         # 7. feedback --------------------------------------------------------------------------
         if clock.stepped:
+            clock.synced()  # what answers the SYNC in simulated time runs now (SteppedClock.on_sync)
             master.wait_feedback(self.feedback_wait_s)
         for i, link in enumerate(links):
             self.actual_q[i] = link.actual / self.cpu[i]

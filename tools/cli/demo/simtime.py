@@ -181,6 +181,7 @@ def run_sim(
         try:
             gw.configure()
             gw.activate()
+            gw.loop.submit(lambda: _answer_in_the_loop(drives, clock))
             started = gw.command("start", StartRequest())
             kind = "corrected" if corrected else "uncorrected"
             log(f"{kind} run (simulated time): job {started['job']} started")
@@ -226,6 +227,15 @@ def run_sim(
             "simulated_s": simulated,
             "wall_s": wall,
         }
+
+
+def _answer_in_the_loop(drives: DriveSet, clock: SteppedClock) -> None:
+    """From the next cycle on the drives answer each SYNC in the loop's thread (DriveSet.pump), not
+    in a receive thread of their own: a frame no longer goes from thread to thread, which had cost
+    a cycle about 1 ms of waiting, more than the cycle's work. Run in the loop's thread at a cycle's
+    start (RtLoop.submit), when the last SYNC is answered and nothing is on its way to the drives."""
+    drives.take_reception()
+    clock.on_sync = drives.pump
 
 
 def _lasers(cfg: CellConfig, gw: Gateway, plant: CellPlant) -> PanelLaser:
