@@ -320,55 +320,9 @@ def assert_within_vmax(cfg, rows) -> None:
     assert (np.abs(np.diff(rows["cmd"].astype(np.int64), axis=0)).max(axis=0) <= vmax).all()
 
 
-def test_sigkill_mid_job_keeps_the_record_and_a_restart_runs_a_job(tmp_path):
-    """SIGKILL of `cellgate run` 2 s into the standard job: nothing stops the motion in an orderly
-    way (the simulated drives die with it; real drives' heartbeat consumers, 0x1016, see the gateway
-    gone and fault). The record reads back, its last cycle within 0.6 s of the kill (a flush every
-    record_flush_s); a new daemon on the same config (same Zenoh port) reaches IDLE and runs a job."""
-    cfg_path = daemon_config(tmp_path)
-    cfg = load_config(cfg_path)
-    job = short_job(tmp_path)
-    daemon = _spawn(tmp_path, "gateway", [*RUN, str(cfg_path)])
-    try:
-        with DaemonClient(cfg) as client:
-            _wait_ready(client, daemon)
-            client.command("start")
-            wait_status(client, lambda s: s.state == "RUNNING" and s.job.progress > 0, daemon=daemon)
-            time.sleep(2.0)
-            killed = time.time()
-            daemon.kill()
-            daemon.wait(10)
-    finally:
-        _stop(daemon)
-    first = latest_record(tmp_path / "runs")
-    _, rows, events = read_record(first)
-    start = next(e for e in events if e["kind"] == "job_start")
-    running = np.flatnonzero(rows["state"] == STATES.index("RUNNING"))
-    last_wall = start["wall"] + rows["t_s"][-1] - rows["t_s"][running[0]]
-    print(f"SIGKILL: the record's last cycle {1e3 * (killed - last_wall):.0f} ms before the kill")
-    assert -0.05 < killed - last_wall < 0.6
-    assert rows["state"][-1] == STATES.index("RUNNING") and len(running) > 1.5 / cfg.cycle_s
-    assert not [e for e in events if e["kind"] == "job_end"]
-    assert_within_vmax(cfg, rows)
-    again = _spawn(tmp_path, "gateway-again", [*RUN, str(cfg_path)])
-    try:
-        with DaemonClient(cfg) as client:
-            _wait_ready(client, again)
-            job_id = client.command("start", path=job)["job"]
-            done = wait_status(
-                client, lambda s: s.job is not None and s.job.id == job_id and s.state != "RUNNING"
-            )
-            assert done.state == "IDLE" and done.job.state == "completed", (done.state, done.fault)
-    finally:
-        _stop(again)
-    assert again.returncode == 0
-    assert latest_record(tmp_path / "runs") != first and read_record(first)[1].shape == rows.shape
-
-
-def test_sigterm_mid_job_stops_along_the_path_exits_cleanly_and_a_restart_runs_a_job(tmp_path):
-    """SIGTERM to `cellgate run` 2 s into the standard job, at speed: a controlled stop of every
-    axis along the path (no step beyond vmax), the job aborted, the drives disabled, exit 0 with
-    the record complete up to the end; a new daemon on the same config runs a job."""
+def hit_mid_job(tmp_path: Path, hit):
+    """A daemon on daemon_config runs the standard job; 2 s in, at speed, `hit(daemon)`.
+    Returns (config path, config, time of the hit, what hit returned)."""
     cfg_path = daemon_config(tmp_path)
     cfg = load_config(cfg_path)
     daemon = _spawn(tmp_path, "gateway", [*RUN, str(cfg_path)])
@@ -378,21 +332,15 @@ def test_sigterm_mid_job_stops_along_the_path_exits_cleanly_and_a_restart_runs_a
             client.command("start")
             wait_status(client, lambda s: s.state == "RUNNING" and s.job.progress > 0, daemon=daemon)
             time.sleep(2.0)
-            signalled = time.time()
-            daemon.send_signal(signal.SIGTERM)
-            assert daemon.wait(30) == 0
-            exited = time.time()
+            at = time.time()
+            out = hit(daemon)
     finally:
         _stop(daemon)
-    _, rows, events = read_record(latest_record(tmp_path / "runs"))
-    kinds = [e["kind"] for e in events]
-    assert kinds[-1] == "deactivated", kinds[-5:]
-    assert next(e for e in events if e["kind"] == "job_end")["result"] == "aborted"
-    assert_within_vmax(cfg, rows)
-    moving = np.flatnonzero(np.abs(np.diff(rows["cmd"].astype(np.int64), axis=0)).max(axis=1) > 0)
-    stopped = next(e for e in events if e["kind"] == "deactivated")["wall"]
-    print(f"SIGTERM: at rest, disabled {stopped - signalled:.2f} s after it, exit {exited - signalled:.2f} s")
-    assert len(moving) and moving[-1] < len(rows) - 2  # the targets came to rest before the loop ended
+    return cfg_path, cfg, at, out
+
+
+def assert_a_restart_runs_a_job(tmp_path: Path, cfg_path: Path, cfg) -> None:
+    """A new daemon on the same config (same Zenoh port) reaches IDLE, runs a job and exits cleanly."""
     again = _spawn(tmp_path, "gateway-again", [*RUN, str(cfg_path)])
     try:
         with DaemonClient(cfg) as client:
@@ -404,6 +352,50 @@ def test_sigterm_mid_job_stops_along_the_path_exits_cleanly_and_a_restart_runs_a
             assert done.state == "IDLE" and done.job.state == "completed", (done.state, done.fault)
     finally:
         _stop(again)
+    assert again.returncode == 0
+
+
+def test_sigkill_mid_job_keeps_the_record_and_a_restart_runs_a_job(tmp_path):
+    """SIGKILL of `cellgate run` 2 s into the standard job: nothing stops the motion in an orderly
+    way (the simulated drives die with it; real drives' heartbeat consumers, 0x1016, see the gateway
+    gone and fault). The record reads back, its last cycle within 0.6 s of the kill (a flush every
+    record_flush_s); a new daemon on the same config (same Zenoh port) reaches IDLE and runs a job."""
+    cfg_path, cfg, killed, _ = hit_mid_job(tmp_path, lambda daemon: (daemon.kill(), daemon.wait(10)))
+    first = latest_record(tmp_path / "runs")
+    _, rows, events = read_record(first)
+    start = next(e for e in events if e["kind"] == "job_start")
+    running = np.flatnonzero(rows["state"] == STATES.index("RUNNING"))
+    last_wall = start["wall"] + rows["t_s"][-1] - rows["t_s"][running[0]]
+    print(f"SIGKILL: the record's last cycle {1e3 * (killed - last_wall):.0f} ms before the kill")
+    assert -0.05 < killed - last_wall < 0.6
+    assert rows["state"][-1] == STATES.index("RUNNING") and len(running) > 1.5 / cfg.cycle_s
+    assert not [e for e in events if e["kind"] == "job_end"]
+    assert_within_vmax(cfg, rows)
+    assert_a_restart_runs_a_job(tmp_path, cfg_path, cfg)
+    assert latest_record(tmp_path / "runs") != first and read_record(first)[1].shape == rows.shape
+
+
+def test_sigterm_mid_job_stops_along_the_path_exits_cleanly_and_a_restart_runs_a_job(tmp_path):
+    """SIGTERM to `cellgate run` 2 s into the standard job, at speed: a controlled stop of every
+    axis along the path (no step beyond vmax), the job aborted, the drives disabled, exit 0 with
+    the record complete up to the end; a new daemon on the same config runs a job."""
+
+    def sigterm(daemon) -> tuple[int, float]:
+        daemon.send_signal(signal.SIGTERM)
+        return daemon.wait(30), time.time()
+
+    cfg_path, cfg, signalled, (status, exited) = hit_mid_job(tmp_path, sigterm)
+    assert status == 0
+    _, rows, events = read_record(latest_record(tmp_path / "runs"))
+    kinds = [e["kind"] for e in events]
+    assert kinds[-1] == "deactivated", kinds[-5:]
+    assert next(e for e in events if e["kind"] == "job_end")["result"] == "aborted"
+    assert_within_vmax(cfg, rows)
+    moving = np.flatnonzero(np.abs(np.diff(rows["cmd"].astype(np.int64), axis=0)).max(axis=1) > 0)
+    stopped = next(e for e in events if e["kind"] == "deactivated")["wall"]
+    print(f"SIGTERM: at rest, disabled {stopped - signalled:.2f} s after it, exit {exited - signalled:.2f} s")
+    assert len(moving) and moving[-1] < len(rows) - 2  # the targets came to rest before the loop ended
+    assert_a_restart_runs_a_job(tmp_path, cfg_path, cfg)
 
 
 def test_the_vision_service_killed_mid_job_stops_the_corrections_not_the_job(tmp_path):

@@ -124,10 +124,16 @@ class RssSampler:
 
 def run_jobs(client: DaemonClient, daemon, seconds: float, runs: list[dict], on_end) -> None:
     """The default job, again and again until `seconds` have passed, into `runs`; a fault is reset
-    and its job (paused by the reset) aborted."""
+    and its job (paused by the reset) aborted; a fault at rest between jobs is reset too."""
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         t0 = time.monotonic()
+        status = client.next_status()
+        if status.fault is not None:  # faulted at rest, between two jobs: counted, reset, go on
+            runs.append({"id": None, "state": "idle fault", "fault": status.fault.message})
+            client.command("reset")
+            _wait_ready(client, daemon)
+            continue
         started = client.command("start")
         status = _wait_job(client, started["job"], started["duration_s"] + FINAL_ALIGN_S, lambda _m: None)
         final = status.corrections.get("final") or {}
