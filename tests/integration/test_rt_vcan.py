@@ -60,10 +60,8 @@ def default_cell(tmp_path):
     }
     cfg_path = tmp_path / "cell.yaml"
     cfg_path.write_text(yaml.safe_dump(data))
-    # as deployed: real drives answer within their cycle whatever the PC does. UML has one CPU:
-    # below the daemon's helper threads (SCHED_FIFO 49, gateway/daemon/main.py) the simulated drives
-    # got no CPU while the job was planned, 300 ms and more, and faulted on SYNC loss (0x8700)
-    drives = DrivesProcess([], log=tmp_path / "drives.err", config=str(cfg_path), fifo=51).start()
+    # as deployed: real drives answer within their cycle, the loop runs SCHED_FIFO 50
+    drives = DrivesProcess([], log=tmp_path / "drives.err", config=str(cfg_path), fifo=45).start()
     log = (tmp_path / "daemon.err").open("w+")
     daemon = subprocess.Popen(
         [sys.executable, "-m", "cellgate.main", "run", "--config", str(cfg_path)], cwd=REPO, stderr=log
