@@ -29,9 +29,11 @@ def test_a_minute_of_jobs_completes_fuses_every_pose_and_records_as_predicted(tm
     assert out["jobs"]["by_outcome"] == {"completed": out["jobs"]["run"]}, out["jobs"]
     assert all(run["final_alignment"] == "done" for run in out["jobs"]["runs"]), out["jobs"]
     c = out["corrections"]
-    handled = sum(c[k] for k in ("fused", "rejected", "invalid", "replayed", "skipped"))
+    # `skipped` counts poses that came with no job and corrections the loop had moved past: at most
+    # that many poses, and a few on their way at the end, are not fused or refused
+    taken = sum(c[k] for k in ("fused", "rejected", "invalid", "replayed"))
     published = c["poses_published"]
-    assert published - 5 <= handled <= published, c  # a few may be on their way at the end
+    assert published - 5 - c["skipped"] <= taken <= published, c
     assert c["invalid"] == c["replayed"] == 0 and c["applied"] > 0, c
     assert out["record"]["lost_rows"] == 0
     assert 0.9 <= out["record"]["ratio"] <= 1.05, out["record"]
