@@ -14,6 +14,7 @@ import can
 import pytest
 
 from gateway.daemon.client import DaemonError
+from tests.unit.test_fault_injection import junk_frames
 
 from .harness import DrivesProcess
 from .test_gateway_vcan import HEARTBEAT_TIMEOUT_MS, _check_end, _fault_wall_time, _wait_status, cell
@@ -85,12 +86,8 @@ def test_junk_frames_move_nothing_and_an_emcy_storm_stops_the_cell_once(cell):
     rng = random.Random(7)
     emcy = can.Message(arbitration_id=0x83, data=struct.pack("<HB5x", 0x5441, 0x21), is_extended_id=False)
     with can.Bus(interface="socketcan", channel="vcan0") as bus:
-        for _ in range(1000):
-            n = rng.randint(0, 8)
-            _send(
-                bus,
-                can.Message(arbitration_id=rng.randint(1, 0x7F), data=rng.randbytes(n), is_extended_id=False),
-            )
+        for frame in junk_frames(rng, 1000):
+            _send(bus, frame)
         status = client.next_status(timeout=10)
         assert status.state == "RUNNING" and status.fault is None, (status.state, status.fault)
         stormed = time.time()
