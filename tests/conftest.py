@@ -1,8 +1,14 @@
-"""Shared fixtures: the default cell config, a correction worker fed by hand."""
+"""Shared fixtures: the default cell config, a correction worker fed by hand; a guard that no
+thread or process a test module started outlives it."""
 
 from __future__ import annotations
 
+import os
+import signal
+import threading
+import time
 from collections import Counter
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -33,3 +39,39 @@ def correction_worker(cfg):
     worker = CorrectionWorker(corrector, session)
     yield worker, counts
     worker.close()
+
+
+def _live_children() -> list[tuple[int, str]]:
+    """(pid, command) of this process's children that have not exited (zombies aside)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:  # exited meanwhile
+            continue
+        name, rest = text[text.index("(") + 1 : text.rindex(")")], text[text.rindex(")") + 2 :].split()
+        if int(rest[1]) == os.getpid() and rest[0] != "Z":
+            found.append((int(stat.parent.name), name))
+    return found
+
+
+@pytest.fixture(scope="module", autouse=True)
+def nothing_outlives_its_module():
+    """A thread or child process left running by a module fails it, and the process is killed.
+
+    A loop thread left behind by a failed set-up kept spinning through the rest of a CI run: every
+    later cycle test overran, and the interpreter then waited on it at exit until CI's time ran out.
+    """
+    before = set(threading.enumerate())
+    yield
+    deadline = time.monotonic() + 5.0  # threads told to stop may take a cycle or a join to end
+    while True:
+        threads = [t.name for t in threading.enumerate() if t not in before and t.is_alive()]
+        children = _live_children()
+        if not (threads or children) or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
+    for pid, _ in children:
+        os.kill(pid, signal.SIGKILL)
+    if threads or children:
+        pytest.fail(f"left running by this module: threads {threads}, processes {children}", pytrace=False)

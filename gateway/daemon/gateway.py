@@ -119,7 +119,10 @@ class Gateway:
             raise MasterError(f"gateway.sync_source kernel needs socketcan, not {self.cfg.can.interface}")
         if realtime and (source == "kernel" or (source == "auto" and self.cfg.can.interface == "socketcan")):
             self.master.start_kernel_sync(self.cfg.cycle_s)
-        self._thread = threading.Thread(target=self.loop.run, kwargs={"realtime": realtime}, name="rt-loop")
+        # a daemon thread: a process whose main thread died must not go on streaming targets
+        self._thread = threading.Thread(
+            target=self.loop.run, kwargs={"realtime": realtime}, name="rt-loop", daemon=True
+        )
         self._thread.start()
         # the enable sequence reads each drive's statusword from its TPDOs: wait for the first ones
         self._wait(

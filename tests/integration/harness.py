@@ -63,6 +63,9 @@ def _run_inside(config: pytest.Config, nodeids: list[str]) -> dict[str, tuple[st
         reporter = config.pluginmanager.get_plugin("terminalreporter")
         if reporter is not None:
             reporter.write_line(f"\nvcan: UML run of {len(nodeids)} tests took {took:.0f} s: {summary[0]}")
+            if junit.exists():  # the host's --durations sees one proxy hold all of it
+                for seconds, name in _slowest(junit):
+                    reporter.write_line(f"vcan: {seconds:7.1f} s  {name}")
         if not junit.exists():
             text = (result.stderr or result.stdout).strip().splitlines()[-12:]
             kind = "unavailable" if result.returncode == vcan.HARNESS_FAILED else "error"
@@ -75,6 +78,12 @@ def _junit_key(nodeid: str) -> tuple[str, str]:
     path, *rest = nodeid.split("::")
     parts = [path.removesuffix(".py").replace("/", "."), *rest[:-1]]
     return ".".join(parts), rest[-1]
+
+
+def _slowest(junit: Path, count: int = 8) -> list[tuple[float, str]]:
+    """(seconds, name) of the UML run's slowest tests, from its junit XML."""
+    cases = [(float(c.get("time", 0)), c.get("name", "")) for c in ET.parse(junit).iter("testcase")]
+    return sorted(cases, reverse=True)[:count]
 
 
 def _parse_junit(junit: Path, nodeids: list[str]) -> dict[str, tuple[str, str]]:

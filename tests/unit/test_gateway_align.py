@@ -8,6 +8,7 @@ actual positions (vision.laser.sim.PanelLaser) and publishes the normals on cell
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import socket
 import threading
@@ -68,46 +69,44 @@ def cell(tmp_path):
             },
         }
     )
-    drives = DriveSet(cfg, can.Bus(interface="virtual", channel=channel)).start()
-    gw = Gateway(
-        cfg,
-        bus=can.Bus(interface="virtual", channel=channel),
-        clock=MonotonicClock(spin_ns=0),
-        record_dir=tmp_path,
-    )
-    session = open_session(cfg, hub=True)
-    gw.session = session
-    gw.configure()
-    gw.activate()
-    service = ZenohService(gw, session)
-    gw.move(start)
-    gw.wait_idle(60.0)
+    with contextlib.ExitStack() as stack:  # whatever was made is closed, set-up failed or not
+        drives = DriveSet(cfg, can.Bus(interface="virtual", channel=channel)).start()
+        stack.callback(drives.stop)
+        gw = Gateway(
+            cfg,
+            bus=can.Bus(interface="virtual", channel=channel),
+            clock=MonotonicClock(spin_ns=0),
+            record_dir=tmp_path,
+        )
+        stack.callback(gw.close)
+        session = stack.enter_context(contextlib.closing(open_session(cfg, hub=True)))
+        gw.session = session
+        gw.configure()
+        gw.activate()
+        stack.enter_context(contextlib.closing(ZenohService(gw, session)))
+        gw.move(start)
+        gw.wait_idle(60.0)
 
-    tool = ToolFrame.from_config(cfg.laser)
-    sim = SimulatedSensors.from_config(cfg.laser, seed=3)
-    panel = Surface.plate(rotation=FACE_X * Rotation.from_euler("xy", (1.2, -0.9), degrees=True))
-    laser = PanelLaser(
-        sim, NormalEstimator(sim.truth), panel, tool.rotation, tool.position, gw.motion.current_pose
-    )
-    stop = threading.Event()
-    publisher = session.declare_publisher(KeySpace(cfg.cell_id).laser_normal)
+        tool = ToolFrame.from_config(cfg.laser)
+        sim = SimulatedSensors.from_config(cfg.laser, seed=3)
+        panel = Surface.plate(rotation=FACE_X * Rotation.from_euler("xy", (1.2, -0.9), degrees=True))
+        laser = PanelLaser(
+            sim, NormalEstimator(sim.truth), panel, tool.rotation, tool.position, gw.motion.current_pose
+        )
+        stop = threading.Event()
+        publisher = session.declare_publisher(KeySpace(cfg.cell_id).laser_normal)
+        stack.callback(publisher.undeclare)
 
-    def publish() -> None:
-        while not stop.wait(0.05):
-            publisher.put(encode(laser.measure()))
+        def publish() -> None:
+            while not stop.wait(0.05):
+                publisher.put(encode(laser.measure()))
 
-    thread = threading.Thread(target=publish, daemon=True)
-    thread.start()
-    client = DaemonClient(cfg)
-    yield cfg, gw, client, laser
-    stop.set()
-    thread.join(2.0)
-    client.close()
-    service.close()
-    publisher.undeclare()
-    gw.close()
-    drives.stop()
-    session.close()
+        thread = threading.Thread(target=publish, daemon=True)
+        thread.start()
+        stack.callback(thread.join, 2.0)
+        stack.callback(stop.set)
+        client = stack.enter_context(contextlib.closing(DaemonClient(cfg)))
+        yield cfg, gw, client, laser
 
 
 def test_align_over_zenoh_turns_the_tool_normal_to_the_panel(cell):

@@ -79,9 +79,9 @@ def cell(tmp_path):
             clock=MonotonicClock(spin_ns=0),
             record_dir=tmp_path,
         )
+        made.append((drives, gw))  # before enabling: a cell that fails to enable is closed too
         gw.configure()
         gw.activate()
-        made.append((drives, gw))
         return cfg, drives, gw
 
     made: list = []
@@ -320,8 +320,10 @@ def test_replanned_plan_is_swapped_in_at_its_index_without_a_step(cell):
 
 
 class StallingClock(MonotonicClock):
-    """The wall clock, stalling the loop thread once for `stall_s` when the loop reaches `at_cycle`
-    (as a scheduler or a page fault would), after it wrote that cycle's RPDOs."""
+    """The wall clock, stalling the loop thread once when the loop reaches `at_cycle` (as a
+    scheduler or a page fault would), after it wrote that cycle's RPDOs: it wakes `stall_s` after
+    its next deadline. (Sleeping `stall_s` before the nap made the stall that cycle's spare time
+    shorter: 1 ms of 3 at 2 ms, and the record could not show it.)"""
 
     def __init__(self, loop_cycle, at_cycle: int, stall_s: float):
         super().__init__(spin_ns=0)
@@ -329,7 +331,7 @@ class StallingClock(MonotonicClock):
 
     def nap_until(self, t_ns: int) -> None:
         if self.loop_cycle() == self.at_cycle:
-            time.sleep(self.stall_s)
+            t_ns += round(self.stall_s * 1e9)
         super().nap_until(t_ns)
 
 
