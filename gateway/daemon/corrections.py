@@ -45,6 +45,7 @@ from gateway.correction import (
 from gateway.estimator import DOF, NacelleEstimator, predict, residual
 from gateway.messaging import KeySpace, MessageError, decode
 from gateway.messaging.replay import ReplayGuard
+from gateway.rt.clock import compute_thread
 from gateway.states import LoopState as S
 from gateway.trajectory import TrajectoryError, plan_move, replan
 from gateway.trajectory.path import nacelle_transform, pose_transforms
@@ -365,7 +366,7 @@ class CorrectionWorker:
         self._stop = False
         keys = KeySpace(corrector.cfg.cell_id)
         self._sub = session.declare_subscriber(keys.vision_pose, self._on_sample)
-        self._thread = threading.Thread(target=self._run, name="corrections", daemon=True)
+        self._thread = compute_thread(self._run, "corrections")  # the estimator's fits and replans
         self._thread.start()
 
     def _on_sample(self, sample) -> None:

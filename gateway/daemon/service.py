@@ -18,6 +18,7 @@ from collections import OrderedDict
 
 from gateway.messaging import KeySpace, decode, encode
 from gateway.messaging.gateway import REQUESTS, VERBS, CommandReply, GatewayStatus
+from gateway.rt.clock import compute_thread
 
 from .gateway import IMMEDIATE_VERBS, Gateway
 
@@ -96,7 +97,7 @@ class ZenohService:
         if verb in IMMEDIATE_VERBS or verb is None:
             self._answer(query, verb)
         else:
-            threading.Thread(target=self._answer, args=(query, verb), name=f"cmd-{verb}", daemon=True).start()
+            compute_thread(self._answer, f"cmd-{verb}", (query, verb)).start()  # a job's planning
 
     def _answer(self, query, verb: str | None) -> None:
         key = str(query.key_expr)

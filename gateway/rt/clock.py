@@ -8,6 +8,7 @@ after each SYNC and wait for every drive's TPDO instead of for the wall clock).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import sys
@@ -140,8 +141,31 @@ def set_realtime(priority: int) -> str:
     return f"SCHED_FIFO priority {priority}"
 
 
+def compute_thread(target: Callable[..., object], name: str, args: tuple = ()):
+    """A daemon thread for work that may take the CPU for a long time (planning a job, replans,
+    the estimator's fits), always under the normal scheduler, whatever its parent's policy.
+
+    Such work must never be SCHED_FIFO: a real-time thread that computes for hundreds of ms starves
+    every thread below it on its core, the simulated drives' process (a heartbeat 327 ms late inside
+    UML, at the job's start) and the kernel's softirq threads that deliver CAN frames. Threads
+    inherit their creator's policy, and the daemon's Zenoh callback threads are SCHED_FIFO, so the
+    thread drops to SCHED_OTHER itself; set_threads_realtime leaves it there.
+    """
+    import threading
+
+    def run() -> None:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        target(*args)
+
+    thread = threading.Thread(target=run, name=name, daemon=True)
+    thread.cellgate_compute = True
+    return thread
+
+
 def set_threads_realtime(priority: int, skip: set[int] = frozenset()) -> int:
-    """SCHED_FIFO at `priority` for every other live Python thread of this process (by native id).
+    """SCHED_FIFO at `priority` for every other live Python thread of this process (by native id),
+    but those of compute_thread.
 
     A thread that holds the GIL and is preempted by another process stalls the loop thread (a
     priority inversion through the GIL): giving the helper threads (Zenoh, workers, simulated
@@ -154,6 +178,8 @@ def set_threads_realtime(priority: int, skip: set[int] = frozenset()) -> int:
     for thread in threading.enumerate():
         tid = thread.native_id
         if tid is None or tid in skip or thread is threading.current_thread():
+            continue
+        if getattr(thread, "cellgate_compute", False):
             continue
         try:
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))

@@ -22,7 +22,15 @@ import os
 
 import pytest
 
-from .harness import CYCLE_MS, Candump, DrivesProcess, uml_session_results, vcan_present
+from .harness import (
+    CYCLE_MS,
+    UML_TIMEOUT_S,
+    Candump,
+    DrivesProcess,
+    summary_key,
+    uml_session_results,
+    vcan_present,
+)
 
 
 def _required() -> bool:
@@ -36,6 +44,7 @@ class UmlProxy(pytest.Item):
         super().__init__(**kwargs)
         self.inner = inner
         self.add_marker("vcan")
+        self.add_marker(pytest.mark.timeout(UML_TIMEOUT_S + 60))  # the first proxy runs them all
 
     def runtest(self) -> None:
         selected = [it.inner for it in self.session.items if isinstance(it, UmlProxy)]  # after -k/-m
@@ -69,6 +78,11 @@ def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config
     for i, item in enumerate(items):
         if item.get_closest_marker("vcan") is not None and not isinstance(item, UmlProxy):
             items[i] = UmlProxy.from_parent(item.parent, name=item.name, inner=item.nodeid)
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config) -> None:
+    for line in config.stash.get(summary_key, []):
+        terminalreporter.write_line(f"vcan: {line}")
 
 
 # ----- fixtures (used inside UML, where vcan0 exists) --------------------------------------------

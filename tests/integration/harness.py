@@ -20,7 +20,7 @@ from tools import vcan
 
 REPO = Path(__file__).resolve().parents[2]
 CYCLE_MS = 8.0  # relaxed cycle inside UML: clock reads are trapped syscalls, one virtual CPU
-UML_TIMEOUT_S = 900.0
+UML_TIMEOUT_S = 1200.0
 
 
 def vcan_present() -> bool:
@@ -29,6 +29,8 @@ def vcan_present() -> bool:
 
 
 _results_key = pytest.StashKey[dict]()
+summary_key = pytest.StashKey[list]()
+"""Lines about the UML run for the terminal summary (written during a test they would be captured)."""
 
 
 def uml_session_results(config: pytest.Config, nodeids: list[str]) -> dict[str, tuple[str, str]]:
@@ -60,12 +62,10 @@ def _run_inside(config: pytest.Config, nodeids: list[str]) -> dict[str, tuple[st
         log = Path(tmp) / "out"
         log.write_text(result.stdout + result.stderr)
         summary = (result.stdout + result.stderr).strip().splitlines()[-1:] or ["(no output)"]
-        reporter = config.pluginmanager.get_plugin("terminalreporter")
-        if reporter is not None:
-            reporter.write_line(f"\nvcan: UML run of {len(nodeids)} tests took {took:.0f} s: {summary[0]}")
-            if junit.exists():  # the host's --durations sees one proxy hold all of it
-                for seconds, name in _slowest(junit):
-                    reporter.write_line(f"vcan: {seconds:7.1f} s  {name}")
+        lines = [f"UML run of {len(nodeids)} tests took {took:.0f} s: {summary[0]}"]
+        if junit.exists():  # the host's --durations sees one proxy hold all of it
+            lines += [f"{seconds:7.1f} s  {name}" for seconds, name in _slowest(junit)]
+        config.stash[summary_key] = lines
         if not junit.exists():
             text = (result.stderr or result.stdout).strip().splitlines()[-12:]
             kind = "unavailable" if result.returncode == vcan.HARNESS_FAILED else "error"

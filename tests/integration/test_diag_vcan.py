@@ -21,7 +21,7 @@ import pytest
 
 from cellgate.main import main
 
-from .harness import Candump, DrivesProcess
+from .harness import DrivesProcess
 
 pytestmark = pytest.mark.vcan
 
@@ -106,8 +106,8 @@ def test_cansend_frames_are_decoded_live(drives, capsys):
     assert "STOPPED" in states and states[-1] == "OPERATIONAL"  # the drive obeyed the NMT frames
 
 
-def test_a_candump_log_decodes_from_the_file_as_it_did_live(drives, tmp_path, capsys):
-    dump = Candump(tmp_path / "candump.log").start()
+def test_a_candump_log_decodes_from_the_file_as_it_did_live(drives, candump, capsys):
+    dump = candump  # stopped here before its file is read, and by the fixture if the test fails first
 
     def send() -> None:
         for node in NODES:  # SDO traffic among the heartbeats: requests and the drives' answers
@@ -154,8 +154,8 @@ def test_scan_finds_every_node_and_sdo_read_gives_the_cia402_device_type(drives,
     assert (out["value"], out["meaning"]) == (0x00020192, "CiA 402 drive (servo drive)")
 
 
-def test_nmt_stop_stops_a_node_and_start_brings_it_back(drives, tmp_path, capsys):
-    dump = Candump(tmp_path / "nmt.log").start()
+def test_nmt_stop_stops_a_node_and_start_brings_it_back(drives, candump, capsys):
+    dump = candump
     stop = cli_json(capsys, "nmt", "stop", "2", "--timeout", "2")
     assert stop["nodes"][0]["state"] == "STOPPED"
     mark = time.monotonic()

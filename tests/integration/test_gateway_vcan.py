@@ -85,25 +85,32 @@ def cell(tmp_path):
 
     drives = DrivesProcess([], log=tmp_path / "drives.err", config=str(cfg_path)).start()
     log = (tmp_path / "daemon.err").open("w+")
-    daemon = subprocess.Popen(
-        [sys.executable, "-m", "cellgate.main", "run", "--config", str(cfg_path)], cwd=REPO, stderr=log
-    )
-    deadline = time.monotonic() + 90
-    while '"msg": "ready"' not in (tmp_path / "daemon.err").read_text():
-        assert daemon.poll() is None, (tmp_path / "daemon.err").read_text()[-3000:]
-        assert time.monotonic() < deadline, "daemon not ready"
-        time.sleep(0.2)
-    client = DaemonClient(load_config(cfg_path))
-    yield cfg_path, short, drives, client
-    client.close()
-    daemon.terminate()
-    try:
-        assert daemon.wait(timeout=30) == 0, "the daemon did not exit cleanly on SIGTERM"
+    daemon = client = None
+    exit_code = None
+    try:  # the drives and the daemon are stopped whether set-up failed or not
+        daemon = subprocess.Popen(
+            [sys.executable, "-m", "cellgate.main", "run", "--config", str(cfg_path)], cwd=REPO, stderr=log
+        )
+        deadline = time.monotonic() + 90
+        while '"msg": "ready"' not in (tmp_path / "daemon.err").read_text():
+            assert daemon.poll() is None, (tmp_path / "daemon.err").read_text()[-3000:]
+            assert time.monotonic() < deadline, "daemon not ready"
+            time.sleep(0.2)
+        client = DaemonClient(load_config(cfg_path))
+        yield cfg_path, short, drives, client
+        client.close()
+        client = None
+        daemon.terminate()
+        exit_code = daemon.wait(timeout=30)
     finally:
-        if daemon.poll() is None:
+        if client is not None:
+            client.close()
+        if daemon is not None and daemon.poll() is None:
             daemon.kill()
+            daemon.wait()
         drives.stop()
         log.close()
+    assert exit_code == 0, "the daemon did not exit cleanly on SIGTERM"
 
 
 def _wait_status(client, predicate, timeout: float = 120.0):

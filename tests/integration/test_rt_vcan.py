@@ -63,21 +63,25 @@ def default_cell(tmp_path):
     # as deployed: real drives answer within their cycle, the loop runs SCHED_FIFO 50
     drives = DrivesProcess([], log=tmp_path / "drives.err", config=str(cfg_path), fifo=45).start()
     log = (tmp_path / "daemon.err").open("w+")
-    daemon = subprocess.Popen(
-        [sys.executable, "-m", "cellgate.main", "run", "--config", str(cfg_path)], cwd=REPO, stderr=log
-    )
-    deadline = time.monotonic() + 120
-    while '"msg": "ready"' not in (tmp_path / "daemon.err").read_text():
-        assert daemon.poll() is None, (tmp_path / "daemon.err").read_text()[-3000:]
-        assert time.monotonic() < deadline, "daemon not ready"
-        time.sleep(0.2)
-    yield cfg_path, daemon, tmp_path
-    daemon.terminate()
-    try:
-        daemon.wait(timeout=30)
+    daemon = None
+    try:  # the drives and the daemon are stopped whether set-up failed or not
+        daemon = subprocess.Popen(
+            [sys.executable, "-m", "cellgate.main", "run", "--config", str(cfg_path)], cwd=REPO, stderr=log
+        )
+        deadline = time.monotonic() + 120
+        while '"msg": "ready"' not in (tmp_path / "daemon.err").read_text():
+            assert daemon.poll() is None, (tmp_path / "daemon.err").read_text()[-3000:]
+            assert time.monotonic() < deadline, "daemon not ready"
+            time.sleep(0.2)
+        yield cfg_path, daemon, tmp_path
     finally:
-        if daemon.poll() is None:
-            daemon.kill()
+        if daemon is not None:
+            daemon.terminate()
+            try:
+                daemon.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                daemon.kill()
+                daemon.wait()
         drives.stop()
         log.close()
 
