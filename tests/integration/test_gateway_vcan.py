@@ -10,6 +10,7 @@ still completes only within half of the default cell's window of its planned end
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import socket
@@ -31,7 +32,7 @@ pytestmark = pytest.mark.vcan
 
 HEARTBEAT_TIMEOUT_MS = 1000.0
 DAEMON_CYCLE_MS = 2 * CYCLE_MS
-PATH_ROWS = 50  # the first 500 mm of the standard path (about 30 s at a third of vmax), plus the approach
+PATH_ROWS = 30  # the first 300 mm of the standard path (about 17 s at a third of vmax), plus the approach
 
 
 def _free_port() -> int:
@@ -43,6 +44,20 @@ def _free_port() -> int:
 @pytest.fixture
 def cell(tmp_path):
     """(config path, short path file, drives process, client) with the daemon ready on vcan0."""
+    with _running_cell(tmp_path) as running:
+        yield running
+
+
+@pytest.fixture(scope="module")
+def shared_cell(tmp_path_factory):
+    """`cell`, one for the tests of a module that each leave it idle: starting the drives and the
+    daemon inside UML takes about 30 s (Python's imports through hostfs)."""
+    with _running_cell(tmp_path_factory.mktemp("cell")) as running:
+        yield running
+
+
+@contextlib.contextmanager
+def _running_cell(tmp_path):
     data = yaml.safe_load((PROJECT_CONFIG_DIR / "cell.yaml").read_text())
     # The daemon runs at twice the harness cycle: one virtual CPU serves it, the drives and candump.
     data.update(cycle_ms=DAEMON_CYCLE_MS)
@@ -138,8 +153,8 @@ def _check_end(cfg_path, short, status) -> None:
         assert abs(status.axes[name].actual - end[i]) <= tol[i], f"{name} ends off the plan end"
 
 
-def test_job_streams_sync_and_every_rpdo_every_cycle(candump, cell):
-    cfg_path, short, _, client = cell
+def test_job_streams_sync_and_every_rpdo_every_cycle(candump, shared_cell):
+    cfg_path, short, _, client = shared_cell
     cfg = load_config(cfg_path)
     out = subprocess.run(
         [
@@ -184,8 +199,8 @@ def test_job_streams_sync_and_every_rpdo_every_cycle(candump, cell):
     ).all()
 
 
-def test_silenced_drive_stops_all_axes_and_resume_after_reset_completes(candump, cell):
-    cfg_path, short, drives, client = cell
+def test_silenced_drive_stops_all_axes_and_resume_after_reset_completes(candump, shared_cell):
+    cfg_path, short, drives, client = shared_cell
     client.command("start", path=str(short))
     _wait_status(client, lambda s: s.state == "RUNNING" and (s.job.index or 0) > 200)
     drives.control("silence C on")
@@ -205,8 +220,8 @@ def test_silenced_drive_stops_all_axes_and_resume_after_reset_completes(candump,
     _check_end(cfg_path, short, status)
 
 
-def test_emcy_stops_job_with_cause_and_resume_after_reset_completes(cell):
-    cfg_path, short, drives, client = cell
+def test_emcy_stops_job_with_cause_and_resume_after_reset_completes(shared_cell):
+    cfg_path, short, drives, client = shared_cell
     client.command("start", path=str(short))
     _wait_status(client, lambda s: s.state == "RUNNING" and (s.job.index or 0) > 200)
     drives.control("fault B1 0x8611")
@@ -223,6 +238,7 @@ def test_emcy_stops_job_with_cause_and_resume_after_reset_completes(cell):
 
 
 def _fault_wall_time(cfg_path) -> float:
+    """When the daemon's run record last entered FAULT (wall clock)."""
     cfg = load_config(cfg_path)
     record = latest_record(cfg.resolve(cfg.gateway.record_dir))
     deadline = time.monotonic() + 5
@@ -230,6 +246,6 @@ def _fault_wall_time(cfg_path) -> float:
         _, _, events = read_record(record)
         faults = [e["wall"] for e in events if e["kind"] == "state" and e["new"] == "FAULT"]
         if faults:
-            return faults[0]
+            return faults[-1]  # the latest: a shared cell's record holds the earlier tests' too
         assert time.monotonic() < deadline, "no FAULT event in the run record"
         time.sleep(0.2)

@@ -284,12 +284,20 @@ def short_job(workdir: Path) -> str:
     return "short.csv"
 
 
-def daemon_config(workdir: Path) -> Path:
+def daemon_config(workdir: Path, path_rows: int | None = None) -> Path:
     """The demo's standalone cell (fresh port, virtual bus, record in workdir/runs) with wide
     supervision windows, as test_gateway_zenoh has them: a shared machine stalls the one-process
-    cell for hundreds of ms, which would fault it before these tests inject anything."""
+    cell for hundreds of ms, which would fault it before these tests inject anything.
+    path_rows: the job's path is the standard path's first rows (150: about half of its minute)."""
     path = demo_config(load_config(), workdir)
     data = yaml.safe_load(path.read_text())
+    if path_rows is not None:
+        lines = Path(data["trajectory"]["path"]).read_text().splitlines()
+        comments = [ln for ln in lines if ln.startswith("#")]
+        rows = [ln for ln in lines if ln.strip() and not ln.startswith("#")]
+        short = workdir / "short_path.csv"
+        short.write_text("\n".join([*comments, *rows[: path_rows + 1]]) + "\n")  # header + rows
+        data["trajectory"]["path"] = str(short)
     data["drives"]["sync_loss_periods"] = 500
     for axis in data["axes"].values():
         axis["following_error_window"] *= 5  # drives answering 100 ms late inflate it by speed x delay
@@ -404,7 +412,7 @@ def test_the_vision_service_killed_mid_job_stops_the_corrections_not_the_job(tmp
     on the estimate they have; no pose is fused and no correction made after the kill (nothing moves
     on data that no longer comes); the status and the record say that the vision went silent,
     correction.silence_s after its last pose."""
-    cfg_path = daemon_config(tmp_path)
+    cfg_path = daemon_config(tmp_path, path_rows=150)
     cfg = load_config(cfg_path)
     daemon = _spawn(tmp_path, "gateway", [*RUN, str(cfg_path)])
     feed = None

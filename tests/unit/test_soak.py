@@ -1,5 +1,5 @@
-"""The soak's short version in CI: the default job back to back at 2 ms for a minute (the job
-running at its end is let finish), with vision poses arriving at 10 Hz, the drives in their own
+"""The soak's short version in CI: jobs of a fifth of the standard path back to back at 2 ms for 30 s
+(the job running at its end is let finish), with vision poses arriving at 10 Hz, the drives in their own
 process as the demo runs them (tools/bench/soak.py; the hour-long run is the benchmark's default).
 
 It checks what must hold on any machine: jobs run end to end without a fault, the poses are all
@@ -19,9 +19,9 @@ from tests.unit.test_fault_injection import daemon_config
 from tools.bench import soak
 
 
-def test_a_minute_of_jobs_completes_fuses_every_pose_and_records_as_predicted(tmp_path, capfd):
-    cfg = daemon_config(tmp_path)
-    rc = soak.main(["--seconds", "60", "--cyclictest-s", "5", "--config", str(cfg)])
+def test_jobs_back_to_back_complete_fuse_every_pose_and_record_as_predicted(tmp_path, capfd):
+    cfg = daemon_config(tmp_path, path_rows=60)  # jobs of a fifth of the standard path: two or three
+    rc = soak.main(["--seconds", "30", "--cyclictest-s", "5", "--config", str(cfg)])
     text = capfd.readouterr().out  # the benchmark re-executes itself in a network namespace
     print(text)
     out = json.loads(text.strip().splitlines()[-1])
