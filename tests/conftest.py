@@ -41,17 +41,24 @@ def correction_worker(cfg):
     worker.close()
 
 
+KEPT_FOR_LIFE = ("multiprocessing.resource_tracker", "multiprocessing.forkserver")
+"""Children that Python keeps until the interpreter exits (a spawned process pool starts them)."""
+
+
 def _live_children() -> list[tuple[int, str]]:
-    """(pid, command) of this process's children that have not exited (zombies aside)."""
+    """(pid, command) of this process's children that have not exited (zombies and KEPT_FOR_LIFE
+    aside)."""
     found = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
+    for proc in Path("/proc").glob("[0-9]*"):
         try:
-            text = stat.read_text()
+            text = (proc / "stat").read_text()
+            cmdline = (proc / "cmdline").read_bytes().decode(errors="replace")
         except OSError:  # exited meanwhile
             continue
         name, rest = text[text.index("(") + 1 : text.rindex(")")], text[text.rindex(")") + 2 :].split()
-        if int(rest[1]) == os.getpid() and rest[0] != "Z":
-            found.append((int(stat.parent.name), name))
+        if int(rest[1]) != os.getpid() or rest[0] == "Z" or any(k in cmdline for k in KEPT_FOR_LIFE):
+            continue
+        found.append((int(proc.name), name))
     return found
 
 

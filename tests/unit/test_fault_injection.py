@@ -462,7 +462,10 @@ class LinkCutter:
 
     def _accept(self) -> None:
         while True:
-            near, _ = self.server.accept()
+            try:
+                near, _ = self.server.accept()
+            except OSError:  # closed
+                return
             try:
                 if not self.up:
                     raise ConnectionRefusedError
@@ -492,6 +495,13 @@ class LinkCutter:
 
     def restore(self) -> None:
         self.up = True
+
+    def close(self) -> None:
+        """Ends the relay and its threads."""
+        self.cut()
+        with contextlib.suppress(OSError):
+            self.server.shutdown(socket.SHUT_RDWR)  # wakes the accept (close alone does not)
+        self.server.close()
 
 
 def test_a_cut_zenoh_link_stops_no_job_and_no_command_crosses_it(tmp_path):
@@ -525,6 +535,7 @@ def test_a_cut_zenoh_link_stops_no_job_and_no_command_crosses_it(tmp_path):
             assert back.job.id == job_id and client.command("status")["state"] == "IDLE"
     finally:
         _stop(daemon)
+        link.close()
     assert daemon.returncode == 0
     _, _, events = read_record(latest_record(tmp_path / "runs"))
     states = [e["new"] for e in events if e["kind"] == "state"]

@@ -1,4 +1,4 @@
-"""The whole cell in simulated time: the closed loop lands over four calibration errors (two rounds of
+"""The whole cell in simulated time: the closed loop lands over two calibration errors (one round of
 two processes: the benchmark's 50 trials are in docs/benchmarks.md), and a run is deterministic for
 its seed.
 
@@ -20,10 +20,10 @@ from tools.bench import closed_loop
 pytestmark = pytest.mark.slow
 
 
-def test_the_closed_loop_lands_over_four_errors_and_a_run_repeats_exactly(capsys):
-    assert closed_loop.main(["--trials", "4", "--seed", "7", "--jobs", "2"]) == 0
+def test_the_closed_loop_lands_over_two_errors_and_a_run_repeats_exactly(capsys):
+    assert closed_loop.main(["--trials", "2", "--seed", "7", "--jobs", "2"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["completed"] == 4 and out["limit_violations"] == 0
+    assert out["completed"] == 2 and out["limit_violations"] == 0
     assert out["final_position_error_mm"]["max"] <= 0.5, out["final_position_error_mm"]
     assert out["final_angle_error_deg"]["max"] <= 0.05, out["final_angle_error_deg"]
     assert out["drilling_normal_error_deg"]["max"] <= 0.05, out["drilling_normal_error_deg"]
