@@ -93,8 +93,9 @@ def _stall(pid: int, seconds: float) -> None:
 
 
 @pytest.mark.xfail(
-    reason="issue 11, open: inside UML the daemon still faults before or at the job's start in most runs "
-    "(a drive's heartbeat 310-330 ms late, EMCY 0x8700), not yet understood; no run here showed 0x8400",
+    reason="issue 11, open: inside UML the idle cell faults within 25 s of ready in most runs, before "
+    "the job: a drive's heartbeat or TPDOs 300-410 ms late, or the loop itself stalled 304 ms (the fault "
+    "at the job's start from a SCHED_FIFO planning thread is fixed); no run here showed 0x8400",
     strict=False,
 )
 def test_default_job_completes_at_8ms_through_stalls_of_1_5_and_5_cycles(default_cell):
