@@ -1,7 +1,9 @@
-"""Plumbing of the vcan integration tests: the UML session runner, the drives process, candump."""
+"""Plumbing of the vcan integration tests: the UML session runner, the drives process, the daemon,
+candump."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -156,6 +158,32 @@ class Candump:
 
     def cob_ids(self) -> set[int]:
         return {f.can_id for f in self.frames()}
+
+
+@contextlib.contextmanager
+def daemon_process(cfg_path: Path, workdir: Path, ready_s: float = 120.0):
+    """`cellgate run --config cfg_path`, ready (its stderr in workdir/daemon.err), as a Popen; at
+    the end, set-up failed or not, SIGTERM and up to 30 s to exit, then SIGKILL. Its returncode
+    tells afterwards whether it exited cleanly."""
+    err = workdir / "daemon.err"
+    with err.open("w+") as log:
+        daemon = subprocess.Popen(
+            [sys.executable, "-m", "cellgate.main", "run", "--config", str(cfg_path)], cwd=REPO, stderr=log
+        )
+        try:
+            deadline = time.monotonic() + ready_s
+            while '"msg": "ready"' not in err.read_text():
+                assert daemon.poll() is None, err.read_text()[-3000:]
+                assert time.monotonic() < deadline, "daemon not ready"
+                time.sleep(0.2)
+            yield daemon
+        finally:
+            daemon.terminate()
+            try:
+                daemon.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                daemon.kill()
+                daemon.wait()
 
 
 class DrivesProcess:

@@ -26,7 +26,7 @@ from gateway.config import AXIS_NAMES, PROJECT_CONFIG_DIR, load_config
 from gateway.daemon.client import DaemonClient
 from gateway.record import latest_record, read_record
 
-from .harness import CYCLE_MS, REPO, DrivesProcess
+from .harness import CYCLE_MS, REPO, DrivesProcess, daemon_process
 
 pytestmark = pytest.mark.vcan
 
@@ -99,33 +99,15 @@ def _running_cell(tmp_path):
     short.write_text("\n".join(body[: PATH_ROWS + 2]) + "\n")  # header + rows
 
     drives = DrivesProcess([], log=tmp_path / "drives.err", config=str(cfg_path)).start()
-    log = (tmp_path / "daemon.err").open("w+")
-    daemon = client = None
-    exit_code = None
-    try:  # the drives and the daemon are stopped whether set-up failed or not
-        daemon = subprocess.Popen(
-            [sys.executable, "-m", "cellgate.main", "run", "--config", str(cfg_path)], cwd=REPO, stderr=log
-        )
-        deadline = time.monotonic() + 90
-        while '"msg": "ready"' not in (tmp_path / "daemon.err").read_text():
-            assert daemon.poll() is None, (tmp_path / "daemon.err").read_text()[-3000:]
-            assert time.monotonic() < deadline, "daemon not ready"
-            time.sleep(0.2)
-        client = DaemonClient(load_config(cfg_path))
-        yield cfg_path, short, drives, client
-        client.close()
-        client = None
-        daemon.terminate()
-        exit_code = daemon.wait(timeout=30)
+    try:
+        with (
+            daemon_process(cfg_path, tmp_path, ready_s=90.0) as daemon,
+            DaemonClient(load_config(cfg_path)) as client,
+        ):
+            yield cfg_path, short, drives, client
     finally:
-        if client is not None:
-            client.close()
-        if daemon is not None and daemon.poll() is None:
-            daemon.kill()
-            daemon.wait()
         drives.stop()
-        log.close()
-    assert exit_code == 0, "the daemon did not exit cleanly on SIGTERM"
+    assert daemon.returncode == 0, "the daemon did not exit cleanly on SIGTERM"
 
 
 def _wait_status(client, predicate, timeout: float = 120.0):

@@ -26,7 +26,7 @@ import yaml
 from gateway.config import AXIS_NAMES, PROJECT_CONFIG_DIR, load_config
 from gateway.record import latest_record, read_record
 
-from .harness import REPO, DrivesProcess
+from .harness import REPO, DrivesProcess, daemon_process
 
 pytestmark = pytest.mark.vcan
 JOB = ["nice", "-n", "10", sys.executable, "-m", "cellgate.main", "job", "start", "--wait", "--json"]
@@ -62,28 +62,11 @@ def default_cell(tmp_path):
     cfg_path.write_text(yaml.safe_dump(data))
     # as deployed: real drives answer within their cycle, the loop runs SCHED_FIFO 50
     drives = DrivesProcess([], log=tmp_path / "drives.err", config=str(cfg_path), fifo=45).start()
-    log = (tmp_path / "daemon.err").open("w+")
-    daemon = None
-    try:  # the drives and the daemon are stopped whether set-up failed or not
-        daemon = subprocess.Popen(
-            [sys.executable, "-m", "cellgate.main", "run", "--config", str(cfg_path)], cwd=REPO, stderr=log
-        )
-        deadline = time.monotonic() + 120
-        while '"msg": "ready"' not in (tmp_path / "daemon.err").read_text():
-            assert daemon.poll() is None, (tmp_path / "daemon.err").read_text()[-3000:]
-            assert time.monotonic() < deadline, "daemon not ready"
-            time.sleep(0.2)
-        yield cfg_path, daemon, tmp_path
+    try:
+        with daemon_process(cfg_path, tmp_path) as daemon:
+            yield cfg_path, daemon, tmp_path
     finally:
-        if daemon is not None:
-            daemon.terminate()
-            try:
-                daemon.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                daemon.kill()
-                daemon.wait()
         drives.stop()
-        log.close()
 
 
 def _stall(pid: int, seconds: float) -> None:
