@@ -372,9 +372,10 @@ def test_a_stalled_loop_at_09_vmax_never_faults_a_drive(cell, cycles):
     assert all(link.state == "OPERATION ENABLED" for link in gw.master.links)
     gw.record.flush()
     _, rows, _ = read_record(gw.record.path)
-    # the record shows the stall: a SYNC that late, or cycle slots skipped
+    # the record shows the stall, to within a cycle (the loop resumes on its cycle grid, and one CI
+    # run recorded 2.17 ms of a 3 ms stall): a SYNC that late, or cycle slots skipped
     late_ms = rows["jitter_us"].max() / 1e3 + 1e3 * (np.diff(rows["t_s"]).max() - cfg.cycle_s)
-    assert late_ms >= 0.8 * cycles * cfg.cycle_ms, late_ms
+    assert late_ms >= 0.8 * max(0.0, cycles - 1) * cfg.cycle_ms, late_ms
 
 
 def test_a_stall_beyond_the_stall_limit_stops_every_axis_along_the_path(cell):
