@@ -3,6 +3,7 @@ thread or process a test module started outlives it."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
@@ -79,6 +80,7 @@ def nothing_outlives_its_module():
             break
         time.sleep(0.1)
     for pid, _ in children:
-        os.kill(pid, signal.SIGKILL)
+        with contextlib.suppress(ProcessLookupError):  # it may have exited meanwhile
+            os.kill(pid, signal.SIGKILL)
     if threads or children:
         pytest.fail(f"left running by this module: threads {threads}, processes {children}", pytrace=False)
