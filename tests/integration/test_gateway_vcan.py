@@ -25,6 +25,7 @@ import yaml
 from gateway.config import AXIS_NAMES, PROJECT_CONFIG_DIR, load_config
 from gateway.daemon.client import DaemonClient
 from gateway.record import latest_record, read_record
+from tests.unit.test_fault_injection import path_head
 
 from .harness import CYCLE_MS, REPO, DrivesProcess, daemon_process
 
@@ -93,10 +94,7 @@ def _running_cell(tmp_path):
     }
     cfg_path = tmp_path / "cell.yaml"
     cfg_path.write_text(yaml.safe_dump(data))
-    lines = [ln for ln in (PROJECT_CONFIG_DIR / "standard_path.csv").read_text().splitlines() if ln.strip()]
-    body = [ln for ln in lines if not ln.startswith("#")]
-    short = tmp_path / "short_path.csv"
-    short.write_text("\n".join(body[: PATH_ROWS + 2]) + "\n")  # header + rows
+    short = path_head(PROJECT_CONFIG_DIR / "standard_path.csv", tmp_path / "short_path.csv", PATH_ROWS + 1)
 
     drives = DrivesProcess([], log=tmp_path / "drives.err", config=str(cfg_path)).start()
     try:

@@ -284,6 +284,15 @@ def short_job(workdir: Path) -> str:
     return "short.csv"
 
 
+def path_head(source: Path, dest: Path, rows: int) -> Path:
+    """dest: the path file `source` cut after its first `rows` rows (comments and header kept)."""
+    lines = source.read_text().splitlines()
+    comments = [ln for ln in lines if ln.startswith("#")]
+    body = [ln for ln in lines if ln.strip() and not ln.startswith("#")]
+    dest.write_text("\n".join([*comments, *body[: rows + 1]]) + "\n")  # header + rows
+    return dest
+
+
 def daemon_config(workdir: Path, path_rows: int | None = None) -> Path:
     """The demo's standalone cell (fresh port, virtual bus, record in workdir/runs) with wide
     supervision windows, as test_gateway_zenoh has them: a shared machine stalls the one-process
@@ -292,11 +301,7 @@ def daemon_config(workdir: Path, path_rows: int | None = None) -> Path:
     path = demo_config(load_config(), workdir)
     data = yaml.safe_load(path.read_text())
     if path_rows is not None:
-        lines = Path(data["trajectory"]["path"]).read_text().splitlines()
-        comments = [ln for ln in lines if ln.startswith("#")]
-        rows = [ln for ln in lines if ln.strip() and not ln.startswith("#")]
-        short = workdir / "short_path.csv"
-        short.write_text("\n".join([*comments, *rows[: path_rows + 1]]) + "\n")  # header + rows
+        short = path_head(Path(data["trajectory"]["path"]), workdir / "short_path.csv", path_rows)
         data["trajectory"]["path"] = str(short)
     data["drives"]["sync_loss_periods"] = 500
     for axis in data["axes"].values():
