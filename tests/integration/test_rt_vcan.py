@@ -77,8 +77,10 @@ def _stall(pid: int, seconds: float) -> None:
 
 @pytest.mark.xfail(
     reason="issue 11, open: inside UML the idle cell faults within 25 s of ready in most runs, before "
-    "the job: a drive's heartbeat or TPDOs 300-410 ms late, or the loop itself stalled 304 ms (the fault "
-    "at the job's start from a SCHED_FIFO planning thread is fixed); no run here showed 0x8400",
+    "the job, while the operator's client starts: a drive's heartbeat 318-482 ms late (timeout 300 ms), "
+    "or its TPDOs 488 ms late (with 5x windows too), or a following error 2 s into the job; cyclictest "
+    "at the same period and priority sees at most 9.5 ms there, also while clients start, so UML's "
+    "non-preemptible kernel alone does not explain it; cause not found; no run showed 0x8400",
     strict=False,
 )
 def test_default_job_completes_at_8ms_through_stalls_of_1_5_and_5_cycles(default_cell):

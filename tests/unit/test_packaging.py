@@ -32,6 +32,16 @@ def test_the_daemon_imports_no_simulator_and_no_tool():
     assert outside == []
 
 
+def test_an_operator_command_imports_neither_planner_nor_master():
+    """Every subcommand builds the whole parser, and `job start` needs only the Zenoh client: the
+    planner (toppra, which loads matplotlib's pyplot), scipy and the CANopen master stay unloaded
+    (1.2 s more per command here, about 12 s inside UML)."""
+    loaded = _imported_by("cellgate.main; cellgate.main.build_parser(); import gateway.daemon.client")
+    heavy = [m for m in loaded if m.split(".")[0] in ("toppra", "scipy", "matplotlib", "canopen", "ruckig")]
+    assert heavy == []
+    assert [m for m in loaded if m.startswith(("gateway.trajectory", "gateway.master", "gateway.rt"))] == []
+
+
 def _folder(package: str) -> Path:
     """The source folder of a package, through [tool.setuptools.package-dir]."""
     for prefix, folder in sorted(SETUPTOOLS["package-dir"].items(), key=lambda item: -len(item[0])):

@@ -7,7 +7,6 @@ import argparse
 import numpy as np
 
 from gateway.config import AXIS_NAMES, AXIS_UNITS
-from gateway.kinematics import PosePlatform
 
 from ..common import add_config, add_json, config_of, emit, finite_float, integer, table
 
@@ -38,6 +37,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_ik(args: argparse.Namespace) -> int:
+    from gateway.kinematics import PosePlatform  # scipy: not at the parser's build (see plan.py)
+
     platform = PosePlatform.from_config(config_of(args))
     pose = np.array([args.x, args.y, args.z, args.pitch, args.yaw])
     q = platform.inverse(pose)
@@ -62,6 +63,8 @@ def run_ik(args: argparse.Namespace) -> int:
 
 
 def run_fk(args: argparse.Namespace) -> int:
+    from gateway.kinematics import PosePlatform  # scipy: not at the parser's build (see plan.py)
+
     platform = PosePlatform.from_config(config_of(args))
     q = platform.joints.from_counts(np.array(args.counts, dtype=np.int64))
     platform.joints.check(q)

@@ -6,16 +6,16 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from gateway.config import AXIS_NAMES, AXIS_UNITS
-from gateway.kinematics import POSE_FIELDS
-from gateway.trajectory import Plan, duration_lower_bound, peak_ratios, plan_path
 
 from ..common import add_config, add_json, config_of, emit, table
 
-CSV_COLUMNS = ("t_s", *POSE_FIELDS, *AXIS_NAMES, *(f"{n}_counts" for n in AXIS_NAMES), "progress")
+if TYPE_CHECKING:
+    from gateway.trajectory import Plan
 """The contract's columns (docs/cli.md), then `progress` (share of the path done, 0..1)."""
 
 
@@ -59,6 +59,10 @@ class _Progress:
 
 
 def run_plan(args: argparse.Namespace) -> int:
+    # the planner (toppra, scipy) is imported here, not at the parser's build: every subcommand
+    # builds the parser, and the operator's `job start` must start fast (12 s inside UML otherwise)
+    from gateway.trajectory import duration_lower_bound, peak_ratios, plan_path
+
     cfg = config_of(args)
     progress = _Progress()
     t0 = time.perf_counter()
@@ -119,11 +123,15 @@ def _text(o: dict) -> str:
 
 
 def write_csv(plan: Plan, out: Path) -> None:
-    """One row per cycle, columns CSV_COLUMNS; axis values with 12 decimals (rates survive differencing)."""
+    """One row per cycle: t_s, the pose, the axes, their counts, progress; axis values with 12
+    decimals (rates survive differencing)."""
+    from gateway.kinematics import POSE_FIELDS
+
+    columns = ("t_s", *POSE_FIELDS, *AXIS_NAMES, *(f"{n}_counts" for n in AXIS_NAMES), "progress")
     data = np.column_stack([plan.t, plan.pose, plan.q, plan.counts, plan.progress])
     fmt = ["%.6f"] + ["%.9f"] * 5 + ["%.12f"] * 5 + ["%d"] * 5 + ["%.9f"]
     with out.open("w", encoding="utf-8", newline="") as fh:
-        np.savetxt(fh, data, fmt=fmt, delimiter=",", header=",".join(CSV_COLUMNS), comments="")
+        np.savetxt(fh, data, fmt=fmt, delimiter=",", header=",".join(columns), comments="")
 
 
 def plot(plan: Plan, out: Path) -> None:
