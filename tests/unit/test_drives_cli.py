@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -110,3 +111,30 @@ def test_drives_process_answers_sdo_over_udp_multicast_in_a_private_namespace():
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["0x20192", "5"]
+
+
+def test_a_sigterm_to_the_namespace_runner_stops_its_command(tmp_path):
+    """netns.run passes SIGTERM on: a benchmark stopped from outside stops the processes it started."""
+    from cellgate import netns
+
+    if not netns.available():
+        pytest.skip("no loopback-only network namespace here (needs root or user namespaces)")
+    pid_file = tmp_path / "pid"
+    inner = f"import os, time; open({str(pid_file)!r}, 'w').write(str(os.getpid())); time.sleep(60)"
+    runner = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            f"import sys; from cellgate import netns; sys.exit(netns.run({[sys.executable, '-c', inner]!r}))",
+        ],
+        cwd=REPO,
+    )
+    deadline = time.monotonic() + 20
+    while not (pid_file.exists() and pid_file.read_text()):
+        assert time.monotonic() < deadline and runner.poll() is None
+        time.sleep(0.05)
+    inner_pid = int(pid_file.read_text())
+    runner.terminate()
+    runner.wait(10)
+    with pytest.raises(ProcessLookupError):
+        os.kill(inner_pid, 0)

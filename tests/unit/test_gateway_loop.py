@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import can
 import numpy as np
 import pytest
+from can.interfaces.virtual import VirtualBus
 
 from drives.driveset import DriveSet
 from gateway.config import AXIS_NAMES, load_config
@@ -63,7 +64,8 @@ def wait_for(predicate, timeout: float = 20.0, loop=None) -> None:
 def cell(tmp_path):
     """(cfg, drives, gateway): enabled and holding, on a private virtual channel."""
 
-    def make(**overrides):
+    def make(kernel_sync: KernelSyncBus | None = None, **overrides):
+        """kernel_sync: the gateway's bus, timing SYNC as socketcan's broadcast manager does."""
         channel = f"gw-test-{next(_channels)}"
         over = {
             "can": {"channel": channel},
@@ -75,12 +77,14 @@ def cell(tmp_path):
         drives = DriveSet(cfg, can.Bus(interface="virtual", channel=channel)).start()
         gw = Gateway(
             cfg,
-            bus=can.Bus(interface="virtual", channel=channel),
+            bus=kernel_sync.open(channel) if kernel_sync else can.Bus(interface="virtual", channel=channel),
             clock=MonotonicClock(spin_ns=0),
             record_dir=tmp_path,
         )
         made.append((drives, gw))  # before enabling: a cell that fails to enable is closed too
         gw.configure()
+        if kernel_sync:
+            gw.master.start_kernel_sync(cfg.cycle_s)  # as activate() does on socketcan
         gw.activate()
         return cfg, drives, gw
 
@@ -376,6 +380,70 @@ def test_a_stalled_loop_at_09_vmax_never_faults_a_drive(cell, cycles):
     # run recorded 2.17 ms of a 3 ms stall): a SYNC that late, or cycle slots skipped
     late_ms = rows["jitter_us"].max() / 1e3 + 1e3 * (np.diff(rows["t_s"]).max() - cfg.cycle_s)
     assert late_ms >= 0.8 * max(0.0, cycles - 1) * cfg.cycle_ms, late_ms
+
+
+class KernelSyncBus:
+    """The gateway's bus with the SYNC timed outside the loop, as socketcan's broadcast manager
+    times it: python-can's periodic send on a virtual bus that hands the gateway its own frames
+    back, stamped when they were sent (socketcan's loopback). `stall(cob_id, at_cycle, seconds)`
+    stops the loop thread inside its write of that cycle's RPDOs, just before the frame `cob_id`,
+    so the SYNCs of the stall go out between one drive's target and the next (issue 11's candump)."""
+
+    def __init__(self) -> None:
+        self.armed: tuple | None = None
+        self.straddled = 0
+
+    def open(self, channel: str) -> can.BusABC:
+        outer = self
+
+        class Bus(VirtualBus):
+            def send(self, msg, timeout=None):
+                armed = outer.armed
+                if armed is not None and msg.arbitration_id == armed[0] and armed[1]():
+                    outer.armed = None
+                    time.sleep(armed[2])
+                    outer.straddled += 1
+                super().send(msg, timeout)
+
+        return Bus(channel=channel, receive_own_messages=True)
+
+    def stall(self, cob_id: int, due, seconds: float) -> None:
+        self.armed = (cob_id, due, seconds)
+
+
+@pytest.mark.parametrize("cycles", [1.5, 5.0])
+def test_rpdos_straddling_kernel_timed_syncs_are_held_and_no_drive_sees_a_double_step(cell, cycles):
+    """The loop stalled between node 3's and node 4's RPDO for 1.5 and 5 cycles while the SYNC
+    keeps its own time, every axis at 0.9 vmax: without the hold, nodes 4 and 5 would latch two
+    plan steps at the next SYNC (1.8 vmax, the drives' 0x8400 at their 1.5 tolerance)."""
+    wide = {
+        n: {"following_error_window": 50 * a.following_error_window} for n, a in load_config().axes.items()
+    }
+    kernel = KernelSyncBus()
+    cfg, _drives, gw = cell(
+        kernel_sync=kernel,
+        drives={"sync_loss_periods": 500, "step_tolerance": 1.5},
+        gateway={"feedback_loss_cycles": 1000, "stall_limit_ms": 2000.0, "overrun_limit": 1000}
+        | {"heartbeat_timeout_ms": 3000.0, "sync_source": "loop"},
+        axes=wide,
+    )
+    loop = gw.loop
+    assert gw.sync_source == "kernel (socketcan BCM)"
+    at = loop.cycle + 750  # at full speed
+    kernel.stall(gw.master.links[3].target_pdo.cob_id, lambda: loop.cycle >= at, cycles * cfg.cycle_s)
+    plan = fast_line(cfg, loop.current_q(), 0.9, 3.0)
+    loop.start_job(Job("fast", [plan], id=1))
+    wait_for(lambda: loop.state in ("IDLE", "FAULT"), loop=loop)
+    assert kernel.straddled == 1, (loop.fault, loop.cycle, at)
+    assert loop.fault is None and loop.job.state == "completed", loop.fault
+    assert all(link.state == "OPERATION ENABLED" for link in gw.master.links)
+    gw.record.flush()
+    _, rows, _ = read_record(gw.record.path)
+    assert rows["held"].sum() >= 1, "the straddled SYNC left no held cycle"
+    cpu = np.array([cfg.axes[n].counts_per_unit for n in AXIS_NAMES])
+    vmax = np.array([cfg.axes[n].vmax for n in AXIS_NAMES])
+    step = np.abs(np.diff(rows["cmd"], axis=0)) / cpu
+    assert (step <= vmax * cfg.cycle_s + 2 / cpu).all(), step.max(axis=0) / (vmax * cfg.cycle_s)
 
 
 def test_a_stall_beyond_the_stall_limit_stops_every_axis_along_the_path(cell):

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 import tempfile
 import threading
@@ -215,6 +216,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     error_args(ap)
     args = ap.parse_args(argv)
+    # SIGTERM unwinds like an error: the daemon and the drives are stopped, not left running
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     if args.drives == "process" and foreign_interfaces():  # not in a loopback-only namespace yet
         if not netns.available():
             ap.error("--drives process needs a loopback-only network namespace (unshare and ip)")

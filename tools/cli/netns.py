@@ -16,8 +16,10 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import threading
 
 HARNESS_FAILED = 125
 SETUP = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo"
@@ -33,13 +35,22 @@ def command(cmd: list[str]) -> list[str]:
 
 
 def run(cmd: list[str], **popen) -> int:
-    """Run `cmd` inside the namespace; its exit status, or HARNESS_FAILED with the reason on stderr."""
+    """Run `cmd` inside the namespace; its exit status, or HARNESS_FAILED with the reason on stderr.
+    A SIGTERM to this process is passed on, so the command stops what it started (from the main
+    thread; elsewhere the signal is left as it is)."""
     try:
         wrapped = command(cmd)
     except OSError as exc:
         print(exc, file=sys.stderr)
         return HARNESS_FAILED
-    return subprocess.run(wrapped, check=False, **popen).returncode
+    proc = subprocess.Popen(wrapped, **popen)
+    forward = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, lambda *_: proc.terminate()) if forward else None
+    try:
+        return proc.wait()
+    finally:
+        if forward:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def available() -> bool:
