@@ -415,7 +415,9 @@ class KernelSyncBus:
 def test_rpdos_straddling_kernel_timed_syncs_are_held_and_no_drive_sees_a_double_step(cell, cycles):
     """The loop stalled between node 3's and node 4's RPDO for 1.5 and 5 cycles while the SYNC
     keeps its own time, every axis at 0.9 vmax: without the hold, nodes 4 and 5 would latch two
-    plan steps at the next SYNC (1.8 vmax, the drives' 0x8400 at their 1.5 tolerance)."""
+    plan steps at the next SYNC (1.8 vmax, the drives' 0x8400 at their 1.5 tolerance). The SYNC
+    thread is an ordinary Python thread, which a loaded machine delays: the enable sequence, which
+    waits for SYNCs, gets 3 s (one run in 12 missed 0.5 s beside the soak)."""
     wide = {
         n: {"following_error_window": 50 * a.following_error_window} for n, a in load_config().axes.items()
     }
@@ -424,7 +426,7 @@ def test_rpdos_straddling_kernel_timed_syncs_are_held_and_no_drive_sees_a_double
         kernel_sync=kernel,
         drives={"sync_loss_periods": 500, "step_tolerance": 1.5},
         gateway={"feedback_loss_cycles": 1000, "stall_limit_ms": 2000.0, "overrun_limit": 1000}
-        | {"heartbeat_timeout_ms": 3000.0, "sync_source": "loop"},
+        | {"heartbeat_timeout_ms": 3000.0, "sync_source": "loop", "enable_timeout_s": 3.0},
         axes=wide,
     )
     loop = gw.loop
