@@ -21,11 +21,12 @@ from tools.bench import soak
 
 def test_jobs_back_to_back_complete_fuse_every_pose_and_record_as_predicted(tmp_path, capfd):
     cfg = daemon_config(tmp_path, path_rows=60)  # jobs of a fifth of the standard path: two or three
-    rc = soak.main(["--seconds", "30", "--cyclictest-s", "5", "--config", str(cfg)])
+    rc = soak.main(["--seconds", "30", "--idle", "3", "--cyclictest-s", "5", "--config", str(cfg)])
     text = capfd.readouterr().out  # the benchmark re-executes itself in a network namespace
     print(text)
     out = json.loads(text.strip().splitlines()[-1])
     assert rc == 0 and out["error"] is None, (out["jobs"], out["error"])
+    assert out["idle"] == {"seconds": 3.0, "fault": None}
     assert out["jobs"]["by_outcome"] == {"completed": out["jobs"]["run"]}, out["jobs"]
     assert all(run["final_alignment"] == "done" for run in out["jobs"]["runs"]), out["jobs"]
     c = out["corrections"]

@@ -1,8 +1,8 @@
 """Soak of the gateway daemon: jobs back to back at 2 ms for an hour, with vision poses arriving.
 
-    python tools/bench/soak.py [--seconds N] [--pose-hz H] [--sigma-mm S] [--sigma-deg D]
-        [--cyclictest-s S] [--rss-every S] [--drives daemon|process] [--seed S] [--config CFG]
-        [--keep DIR]
+    python tools/bench/soak.py [--seconds N] [--jobs J] [--idle S] [--busy] [--pose-hz H]
+        [--sigma-mm S] [--sigma-deg D] [--cyclictest-s S] [--rss-every S] [--drives daemon|process]
+        [--seed S] [--config CFG] [--keep DIR]
 
 The daemon (`cellgate run`) runs as a process of its own, with a config made as the demo makes it
 (cellgate.demo.cell.demo_config: a free loopback port, the run record in a temporary directory) at
@@ -12,12 +12,14 @@ cellgate.netns). `--drives daemon` puts them inside the daemon (`--sim-drives`, 
 they then share its interpreter (on this 2-core machine, commit 235786a, both jobs of a minute
 faulted that way: the drives answered late, and the following error grew past its window). This process
 starts the default job again as soon as the last one has ended and its final alignment at rest is
-done, for N seconds (default 3600; the job running at the end is let finish), while a synthetic
+done, for N seconds (default 3600; the job running at the end is let finish) or J jobs, while a synthetic
 camera (cellgate.demo.pose_feed.PoseFeed) publishes vision poses on cell/<id>/vision/pose at H Hz:
 the true target pose (off by the demo's calibration error) at the axes' actual positions of the
 newest status, plus Gaussian noise of the stated sigma, stamped with the status's actual_stamp. No
 image is rendered: the soak measures the gateway, not the renderer. A fault is
-reset and the soak goes on.
+reset and the soak goes on. `--idle S`: the cell first rests S s after `ready` (a fault then is
+`idle.fault`); `--busy`: a process of this user spins one core for the whole run (issue 11: idle
+10 minutes, then 3 jobs, one core busy: `--idle 600 --jobs 3 --busy`).
 
 Prints one JSON object:
 
@@ -40,6 +42,7 @@ from __future__ import annotations
 import argparse
 import json
 import signal
+import subprocess
 import sys
 import tempfile
 import threading
@@ -123,11 +126,25 @@ class RssSampler:
         }
 
 
-def run_jobs(client: DaemonClient, daemon, seconds: float, runs: list[dict], on_end) -> None:
-    """The default job, again and again until `seconds` have passed, into `runs`; a fault is reset
-    and its job (paused by the reset) aborted; a fault at rest between jobs is reset too."""
+def rest(client: DaemonClient, seconds: float) -> dict:
+    """The cell at rest for `seconds`, its status watched: the first fault, and when."""
+    t0 = time.monotonic()
+    while (elapsed := time.monotonic() - t0) < seconds:
+        status = client.next_status()
+        if status.fault is not None:
+            return {"seconds": round(elapsed, 1), "fault": status.fault.message}
+        time.sleep(min(1.0, max(0.0, seconds - elapsed)))
+    return {"seconds": seconds, "fault": None}
+
+
+def run_jobs(
+    client: DaemonClient, daemon, seconds: float, runs: list[dict], on_end, jobs: int | None
+) -> None:
+    """The default job, again and again until `seconds` have passed (or `jobs` have run), into
+    `runs`; a fault is reset and its job (paused by the reset) aborted; a fault at rest between jobs
+    is reset too."""
     deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and (jobs is None or sum(r["id"] is not None for r in runs) < jobs):
         t0 = time.monotonic()
         status = client.next_status()
         if status.fault is not None:  # faulted at rest, between two jobs: counted, reset, go on
@@ -198,6 +215,11 @@ def late_budget(cycles: dict, seconds: float, window_s: float, before: dict | No
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=3600.0, help="run jobs for this long, s (default 3600)")
+    ap.add_argument(
+        "--jobs", type=int, help="stop after this many jobs (default: as many as --seconds allow)"
+    )
+    ap.add_argument("--idle", type=float, default=0.0, help="rest this long after ready, before the jobs, s")
+    ap.add_argument("--busy", action="store_true", help="a process spins one core for the whole run")
     ap.add_argument("--pose-hz", type=float, default=10.0, help="vision poses per second (default 10)")
     ap.add_argument("--sigma-mm", type=float, default=0.05, help="pose position noise, 1 sigma, mm")
     ap.add_argument("--sigma-deg", type=float, default=0.01, help="pose pitch and yaw noise, 1 sigma, deg")
@@ -239,15 +261,17 @@ def main(argv: list[str] | None = None) -> int:
         daemon = _spawn(workdir, "gateway", run if drives else [*run, "--sim-drives"])
         rss = RssSampler(daemon.pid, args.rss_every)
         runs: list[dict] = []
-        feed = status = error = None
+        feed = status = error = idle = None
+        spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if args.busy else None
         t0 = time.monotonic()
         try:
             with DaemonClient(cfg) as client:
                 _wait_ready(client, daemon)
+                idle = rest(client, args.idle) if args.idle > 0 else None
                 plant = CellPlant(cfg, error_of(args))
                 feed = PoseFeed(client.session, plant, args.pose_hz, args.sigma_mm, args.sigma_deg, args.seed)
                 try:
-                    run_jobs(client, daemon, args.seconds, runs, rss.job_end)
+                    run_jobs(client, daemon, args.seconds, runs, rss.job_end, args.jobs)
                 except DaemonError as exc:
                     error = str(exc)
                 finally:
@@ -257,6 +281,9 @@ def main(argv: list[str] | None = None) -> int:
             error = error or str(exc)
         finally:
             wall = time.monotonic() - t0
+            if spinner is not None:
+                spinner.kill()
+                spinner.wait()
             rss.close()
             for proc in [daemon, *([drives] if drives else [])]:
                 _stop(proc)
@@ -270,6 +297,8 @@ def main(argv: list[str] | None = None) -> int:
         "wall_s": round(wall, 1),
         "cycle_ms": CYCLE_MS,
         "drives": args.drives,
+        "busy_core": args.busy,
+        "idle": idle,
         "jobs": {"run": len(runs), "by_outcome": dict(Counter(r["state"] for r in runs)), "runs": runs},
         "cycles": cycles,
         **record,
@@ -288,7 +317,11 @@ def main(argv: list[str] | None = None) -> int:
         "error": error,
     }
     print(json.dumps(out))
-    faulted = error is not None or any(r["state"] == "faulted" or r["fault"] for r in runs)
+    faulted = (
+        error is not None
+        or (idle or {}).get("fault") is not None
+        or any(r["state"] == "faulted" or r["fault"] for r in runs)
+    )
     return 1 if faulted else 0
 
 
