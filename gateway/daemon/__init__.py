@@ -2,8 +2,7 @@
 
 `Gateway` and `MotionInterface` are imported on first use: `gateway.daemon.client`, which every
 operator command imports, must not pull in the planner, the estimator and the CANopen master
-(1.2 s on the cell PC, about 12 s inside UML, where a process start also stalls the real-time
-processes: its kernel cannot preempt).
+(916 more modules, 1.2 s of a command's start on this machine, seconds more inside UML).
 """
 
 from __future__ import annotations

@@ -385,9 +385,10 @@ def test_a_stalled_loop_at_09_vmax_never_faults_a_drive(cell, cycles):
 class KernelSyncBus:
     """The gateway's bus with the SYNC timed outside the loop, as socketcan's broadcast manager
     times it: python-can's periodic send on a virtual bus that hands the gateway its own frames
-    back, stamped when they were sent (socketcan's loopback). `stall(cob_id, at_cycle, seconds)`
-    stops the loop thread inside its write of that cycle's RPDOs, just before the frame `cob_id`,
-    so the SYNCs of the stall go out between one drive's target and the next (issue 11's candump)."""
+    back, stamped when they were sent (socketcan's loopback). `stall(cob_id, due, seconds)` stops
+    the loop thread inside its write of RPDOs, just before the first frame `cob_id` sent once
+    `due()` is true, so the SYNCs of the stall go out between one drive's target and the next
+    (issue 11's candump)."""
 
     def __init__(self) -> None:
         self.armed: tuple | None = None
@@ -426,6 +427,7 @@ def test_rpdos_straddling_kernel_timed_syncs_are_held_and_no_drive_sees_a_double
         kernel_sync=kernel,
         drives={"sync_loss_periods": 500, "step_tolerance": 1.5},
         gateway={"feedback_loss_cycles": 1000, "stall_limit_ms": 2000.0, "overrun_limit": 1000}
+        # sync_source loop: activate() leaves the SYNC to the one make() started
         | {"heartbeat_timeout_ms": 3000.0, "sync_source": "loop", "enable_timeout_s": 3.0},
         axes=wide,
     )

@@ -35,7 +35,7 @@ def test_the_daemon_imports_no_simulator_and_no_tool():
 def test_an_operator_command_imports_neither_planner_nor_master():
     """Every subcommand builds the whole parser, and `job start` needs only the Zenoh client: the
     planner (toppra, which loads matplotlib's pyplot), scipy and the CANopen master stay unloaded
-    (1.2 s more per command here, about 12 s inside UML)."""
+    (`job start` started in 2.2 s with them, 0.9 s without, on this machine)."""
     loaded = _imported_by("cellgate.main; cellgate.main.build_parser(); import gateway.daemon.client")
     heavy = [m for m in loaded if m.split(".")[0] in ("toppra", "scipy", "matplotlib", "canopen", "ruckig")]
     assert heavy == []

@@ -16,7 +16,6 @@ from ..common import add_config, add_json, config_of, emit, table
 
 if TYPE_CHECKING:
     from gateway.trajectory import Plan
-"""The contract's columns (docs/cli.md), then `progress` (share of the path done, 0..1)."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -60,7 +59,7 @@ class _Progress:
 
 def run_plan(args: argparse.Namespace) -> int:
     # the planner (toppra, scipy) is imported here, not at the parser's build: every subcommand
-    # builds the parser, and the operator's `job start` must start fast (12 s inside UML otherwise)
+    # builds the parser, and the operator's `job start` must start fast (2.2 s instead of 0.9 s here)
     from gateway.trajectory import duration_lower_bound, peak_ratios, plan_path
 
     cfg = config_of(args)
@@ -123,8 +122,9 @@ def _text(o: dict) -> str:
 
 
 def write_csv(plan: Plan, out: Path) -> None:
-    """One row per cycle: t_s, the pose, the axes, their counts, progress; axis values with 12
-    decimals (rates survive differencing)."""
+    """One row per cycle, the contract's columns (docs/cli.md: t_s, the pose, the axes, their
+    counts), then `progress` (share of the path done, 0..1); axis values with 12 decimals (rates
+    survive differencing)."""
     from gateway.kinematics import POSE_FIELDS
 
     columns = ("t_s", *POSE_FIELDS, *AXIS_NAMES, *(f"{n}_counts" for n in AXIS_NAMES), "progress")
