@@ -352,20 +352,29 @@ def fast_line(cfg, q0, share: float, seconds: float) -> LinePlan:
     return LinePlan(dt, q, PosePlatform.from_config(cfg).forward(q))
 
 
-@pytest.mark.parametrize("cycles", [0.0, 1.5, 5.0])
-def test_a_stalled_loop_at_09_vmax_never_faults_a_drive(cell, cycles):
-    # Only the drives' step check is under test (their default 1.5 vmax, EMCY 0x8400): on a loaded
-    # test machine the in-process drives answer TPDOs tens of cycles late at times, which the
-    # gateway's following-error and stall supervision would rightly call a fault.
-    wide = {
+def wide_windows() -> dict:
+    """Following windows 50x the default's: on a loaded test machine the in-process drives answer
+    TPDOs tens of cycles late at times, which the gateway's supervision would rightly call a fault."""
+    return {
         n: {"following_error_window": 50 * a.following_error_window} for n, a in load_config().axes.items()
     }
-    cfg, _drives, gw = cell(
+
+
+def stall_cell(cell, kernel_sync: KernelSyncBus | None = None, **gateway):
+    """A cell that only the drives' step check (their default 1.5 vmax, EMCY 0x8400) and `gateway`'s
+    overrides can fault: the gateway's feedback, overrun and heartbeat supervision opened wide."""
+    return cell(
+        kernel_sync=kernel_sync,
         drives={"sync_loss_periods": 500, "step_tolerance": 1.5},
-        gateway={"feedback_loss_cycles": 1000, "stall_limit_ms": 2000.0, "overrun_limit": 1000}
-        | {"heartbeat_timeout_ms": 3000.0},
-        axes=wide,
+        gateway={"feedback_loss_cycles": 1000, "overrun_limit": 1000, "heartbeat_timeout_ms": 3000.0}
+        | gateway,
+        axes=wide_windows(),
     )
+
+
+@pytest.mark.parametrize("cycles", [0.0, 1.5, 5.0])
+def test_a_stalled_loop_at_09_vmax_never_faults_a_drive(cell, cycles):
+    cfg, _drives, gw = stall_cell(cell, stall_limit_ms=2000.0)
     loop = gw.loop
     at = loop.cycle + 750  # at full speed
     loop.clock = StallingClock(lambda: loop.cycle, at, cycles * cfg.cycle_s)
@@ -419,17 +428,10 @@ def test_rpdos_straddling_kernel_timed_syncs_are_held_and_no_drive_sees_a_double
     plan steps at the next SYNC (1.8 vmax, the drives' 0x8400 at their 1.5 tolerance). The SYNC
     thread is an ordinary Python thread, which a loaded machine delays: the enable sequence, which
     waits for SYNCs, gets 3 s (one run in 12 missed 0.5 s beside the soak)."""
-    wide = {
-        n: {"following_error_window": 50 * a.following_error_window} for n, a in load_config().axes.items()
-    }
     kernel = KernelSyncBus()
-    cfg, _drives, gw = cell(
-        kernel_sync=kernel,
-        drives={"sync_loss_periods": 500, "step_tolerance": 1.5},
-        gateway={"feedback_loss_cycles": 1000, "stall_limit_ms": 2000.0, "overrun_limit": 1000}
-        # sync_source loop: activate() leaves the SYNC to the one make() started
-        | {"heartbeat_timeout_ms": 3000.0, "sync_source": "loop", "enable_timeout_s": 3.0},
-        axes=wide,
+    # sync_source loop: activate() leaves the SYNC to the one make() started
+    cfg, _drives, gw = stall_cell(
+        cell, kernel, stall_limit_ms=2000.0, sync_source="loop", enable_timeout_s=3.0
     )
     loop = gw.loop
     assert gw.sync_source == "kernel (socketcan BCM)"
@@ -454,14 +456,7 @@ def test_a_stall_beyond_the_stall_limit_stops_every_axis_along_the_path(cell):
     """The loop stalled for 0.4 s at 0.9 vmax, more than gateway.stall_limit_ms (250 ms): FAULT
     `stall` (the gateway's controlled stop along the path, not a drive's fault), the job paused at a
     recorded index; reset and resume complete it."""
-    wide = {
-        n: {"following_error_window": 50 * a.following_error_window} for n, a in load_config().axes.items()
-    }
-    cfg, _drives, gw = cell(
-        drives={"sync_loss_periods": 500, "step_tolerance": 1.5},
-        gateway={"feedback_loss_cycles": 1000, "overrun_limit": 1000, "heartbeat_timeout_ms": 3000.0},
-        axes=wide,
-    )
+    cfg, _drives, gw = stall_cell(cell)
     loop = gw.loop
     loop.clock = StallingClock(lambda: loop.cycle, loop.cycle + 750, 0.4)
     plan = fast_line(cfg, loop.current_q(), 0.9, 3.0)
@@ -482,10 +477,7 @@ def test_a_faulted_slider_stops_its_partner_at_the_planned_pitch(cell, faulted):
     """B1 and B2 drive one scissor: a fault of either one must not let the other run on and tilt
     the platform. Both move in parallel at 0.9 vmax (a constant planned difference); through the
     fault and both stops, their actual difference stays within 0.5 mm of the plan's."""
-    wide = {
-        n: {"following_error_window": 50 * a.following_error_window} for n, a in load_config().axes.items()
-    }
-    cfg, drives, gw = cell(axes=wide)
+    cfg, drives, gw = cell(axes=wide_windows())
     loop = gw.loop
     plan = fast_line(cfg, loop.current_q(), 0.9, 3.0)
     loop.start_job(Job("fast", [plan], id=1))
