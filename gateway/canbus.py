@@ -1,7 +1,7 @@
 """Opening the configured CAN bus: one place for every user (master, simulated drives, candump).
 
 Interfaces (`can.interface`):
-- `virtual`: python-can's in-process bus, the embedded default.
+- `virtual`: python-can's in-process bus, the embedded default (as `LocalBus`, below).
 - `socketcan`: Linux SocketCAN (vcan0, can0).
 - `udp_multicast`: python-can's bus between processes on one host without SocketCAN. Its frames
   are IPv4 multicast datagrams, which would leave the machine on any real interface, so it opens
@@ -10,9 +10,12 @@ Interfaces (`can.interface`):
 
 from __future__ import annotations
 
+import queue
 import socket
+import time
 
 import can
+from can.interfaces.virtual import VirtualBus
 
 from gateway.config.bus import CanConfig
 
@@ -32,12 +35,51 @@ def open_bus(cfg: CanConfig) -> can.BusABC:
                 "run under `python -m cellgate.netns --`"
             )
     try:
-        bus = can.Bus(interface=cfg.interface, channel=cfg.channel)
+        if cfg.interface == "virtual":
+            bus = LocalBus(channel=cfg.channel)
+        else:
+            bus = can.Bus(interface=cfg.interface, channel=cfg.channel)
     except (OSError, can.CanError, ImportError) as exc:
         why = getattr(exc, "strerror", None) or str(exc)
         raise ValueError(f"can: cannot open {cfg.interface}:{cfg.channel}: {why}") from exc
     enlarge_receive_buffer(bus)
     return bus
+
+
+class LocalBus(VirtualBus):
+    """python-can's virtual bus, handing each receiver a new Message built from the frame's fields
+    instead of a `copy.deepcopy` of it. Same frames, same channels (it shares python-can's channel
+    registry, so plain virtual buses on the channel hear it and it hears them); the deepcopy was 14 %
+    of a simulated-time run, the drives and the master sending about 15 frames a cycle."""
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._check_if_open()
+        timestamp = msg.timestamp if self.preserve_timestamps else time.time()
+        data = bytes(msg.data)  # the sender may reuse its buffer (canopen's PDO maps do)
+        all_sent = True
+        for bus_queue in self.channel:
+            if bus_queue is self.queue and not self.receive_own_messages:
+                continue
+            copy = can.Message(
+                timestamp=timestamp,
+                arbitration_id=msg.arbitration_id,
+                is_extended_id=msg.is_extended_id,
+                is_remote_frame=msg.is_remote_frame,
+                is_error_frame=msg.is_error_frame,
+                channel=self.channel_id,
+                dlc=msg.dlc,
+                data=data,
+                is_fd=msg.is_fd,
+                is_rx=bus_queue is not self.queue,
+                bitrate_switch=msg.bitrate_switch,
+                error_state_indicator=msg.error_state_indicator,
+            )
+            try:
+                bus_queue.put(copy, block=True, timeout=timeout)
+            except queue.Full:
+                all_sent = False
+        if not all_sent:
+            raise can.CanOperationError("Could not send message to one or more recipients")
 
 
 def foreign_interfaces() -> list[str]:

@@ -329,6 +329,11 @@ class RtLoop:
     def running(self) -> bool:
         return self._thread_id is not None
 
+    @property
+    def commands_waiting(self) -> int:
+        """Commands submitted and not yet taken (they run at the next cycle's start)."""
+        return len(self._commands)
+
     def submit(self, fn: Callable[[], object], timeout_s: float = _COMMAND_TIMEOUT_S):
         """Run `fn` in the loop thread at the next cycle's start and return its result (or raise its
         error). Without a running loop, or from the loop thread itself, `fn` runs at once."""

@@ -1,4 +1,5 @@
-"""Pure parts of the gateway: bus budget, run record, playback ramps, request parsing, candump decoding."""
+"""Pure parts of the gateway: the local bus, bus budget, run record, playback ramps, request parsing,
+candump decoding."""
 
 from __future__ import annotations
 
@@ -6,12 +7,14 @@ import json
 import math
 import tracemalloc
 
+import can
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
 from gateway.busload import BusLoadError, bus_load, check_bus_load, frame_bits
+from gateway.canbus import LocalBus
 from gateway.config import AXIS_NAMES, load_config
 from gateway.daemon.service import parse_request
 from gateway.kinematics import PosePlatform
@@ -22,6 +25,35 @@ from gateway.record import CYCLE_DTYPE, RunRecord, read_record
 from gateway.rt import motion
 from gateway.rt.motion import Playback, stop_cycles
 from gateway.trajectory import plan_joint_move
+
+
+@given(
+    st.integers(0, 0x7FF),
+    st.binary(max_size=8),
+    st.booleans(),
+)
+def test_the_local_bus_delivers_what_pythons_virtual_bus_delivers(can_id, data, own):
+    """LocalBus (no deepcopy) and python-can's VirtualBus hand a receiver the same frame, and a
+    sender that reuses its buffer afterwards (as canopen's PDO maps do) changes neither."""
+    got = {}
+    for kind in (LocalBus, can.interfaces.virtual.VirtualBus):
+        channel = f"parts-{kind.__name__}"
+        sender = kind(channel=channel, receive_own_messages=own, preserve_timestamps=True)
+        receiver = can.interfaces.virtual.VirtualBus(channel=channel)
+        try:
+            buffer = bytearray(data)
+            sender.send(can.Message(timestamp=12.5, arbitration_id=can_id, is_extended_id=False, data=buffer))
+            buffer[:] = b"\xff" * len(buffer)
+            frames = [receiver.recv(0.0), sender.recv(0.0)]
+            got[kind] = [
+                (m.arbitration_id, bytes(m.data), m.dlc, m.timestamp, m.is_rx) if m else None for m in frames
+            ]
+        finally:
+            sender.shutdown()
+            receiver.shutdown()
+    assert got[LocalBus] == got[can.interfaces.virtual.VirtualBus]
+    assert got[LocalBus][0] == (can_id, data, len(data), 12.5, True)
+    assert (got[LocalBus][1] is not None) == own
 
 
 def test_frame_bits_match_the_brief():

@@ -32,7 +32,7 @@ def test_the_closed_loop_lands_over_two_errors_and_a_run_repeats_exactly(capsys)
     e = first["error"]
     error = CalibrationError(e["yaw_deg"], e["pitch_deg"], tuple(e["offset_mm"]))
     again = run_sim(load_config(), error, corrected=True, seed=7, log=lambda _m: None)
-    for key in ("final_position_error_mm", "final_angle_error_deg", "corrections", "final_alignment"):
+    for key in first.keys() - {"error", "wall_s"}:  # the drilling alignment and simulated_s too
         assert json.dumps(again[key], sort_keys=True) == json.dumps(first[key], sort_keys=True), key
     assert again["limit_violations"] == 0 and not again["paused"]
 

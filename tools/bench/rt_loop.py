@@ -43,7 +43,6 @@ import threading
 import time
 from pathlib import Path
 
-import can
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
@@ -52,7 +51,7 @@ from cellgate import netns
 from cellgate.commands.drives import spawn
 from drives.driveset import DriveSet
 from gateway.busload import bus_load
-from gateway.canbus import MULTICAST_GROUP, foreign_interfaces
+from gateway.canbus import MULTICAST_GROUP, foreign_interfaces, open_bus
 from gateway.config import AXIS_NAMES, ConfigError, load_config
 from gateway.master import Master, MasterError
 from gateway.master.layout import LAYOUTS
@@ -85,7 +84,7 @@ def back_and_forth(cfg, q_start, seconds: float) -> list[Plan]:
 def start_drives(cfg, in_process: bool):
     """The simulated drives: a DriveSet here, or a `cellgate drives` process (returns its Popen)."""
     if in_process:
-        return DriveSet(cfg, can.Bus(interface="virtual", channel=cfg.can.channel)).start()
+        return DriveSet(cfg, open_bus(cfg.can)).start()
     args = ["--bus", f"udp_multicast:{MULTICAST_GROUP}", "--cycle-ms", f"{cfg.cycle_ms:g}"]
     return spawn([*args, "--sync-loss-periods", str(SYNC_LOSS_PERIODS)])[0]
 

@@ -50,10 +50,9 @@ def run(args: argparse.Namespace) -> int:
 
 def _sim_drives(cfg):
     """The simulated drives, running in this process on python-can's virtual bus."""
-    import can
-
     from drives import DriveSet
+    from gateway.canbus import open_bus
 
     if cfg.can.interface != "virtual":
         raise CliError(f"--sim-drives needs can.interface virtual, not {cfg.can.interface}")
-    return DriveSet(cfg, can.Bus(interface="virtual", channel=cfg.can.channel)).start()
+    return DriveSet(cfg, open_bus(cfg.can)).start()

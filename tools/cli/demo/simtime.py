@@ -6,11 +6,13 @@ drives on python-can's virtual bus, the plant, the camera renderer and the visio
 
 Every cycle, in the loop's thread (SteppedClock.on_tick, right before the cycle's SYNC):
 - a camera frame is due every 1 / camera.rate_hz s of simulated time from the job's start: the
-  plant gives the true target pose in the real nacelle frame for the drives' actual positions, the
-  renderer draws it (seeded noise) and the vision service measures it;
-- the pose is delivered to the Corrector at its stamp plus the vision's processing latency,
+  plant gives the true target pose in the real nacelle frame for the drives' actual positions, and
+  a worker process (simvision.VisionWorker) renders it (seeded noise) and measures it, while the
+  loop simulates on;
+- the pose is delivered to the Corrector at its frame's time plus the vision's processing latency,
   modelled from the service's measured times (VISION_LATENCY_S per stage), not from this
-  machine's, so the outcome does not depend on how busy the machine is;
+  machine's, so the outcome does not depend on how busy the machine is; the loop waits for the
+  worker only when a pose may be due;
 - the Corrector's tick runs every TICK_NS of simulated time (the final alignment's steps).
 
 The camera renders and the vision service measures a centred window of the sensor that holds the
@@ -28,19 +30,20 @@ import heapq
 import tempfile
 import time
 import uuid
+from collections import deque
+from concurrent.futures import Future
 from pathlib import Path
 
-import can
 import numpy as np
 import yaml
 
 from drives.driveset import DriveSet
 from gateway.align import ToolFrame
+from gateway.canbus import open_bus
 from gateway.config import AXIS_NAMES, CellConfig, load_config
 from gateway.daemon import Gateway
 from gateway.errors import CellgateError
 from gateway.messaging.gateway import AlignRequest, StartRequest
-from gateway.messaging.vision import CameraFrame
 from gateway.record import STATES, read_record
 from gateway.rt.clock import SteppedClock
 from gateway.trajectory.path import load_path
@@ -48,24 +51,23 @@ from vision.laser.calibration import load_calibration
 from vision.laser.normal import NormalEstimator
 from vision.laser.sensors import SimulatedSensors
 from vision.laser.sim import PanelLaser
-from vision.render import Effects, render_frame
-from vision.service import VisionService
 
-from .cell import ProgressLine, drilling_figures, record_figures
+from .cell import CAMERA_RATE_HZ, ProgressLine, drilling_figures, record_figures
 from .plant import CalibrationError, CellPlant, drilling_tool
+from .simturns import TurnMotion, Turns
+from .simvision import VisionWorker
 
-VISION_LATENCY_S = {"ellipse": 0.10, "lowrank": 0.10, "track": 0.012, "none": 0.012}
-"""Capture to publication per stage, s: medians of tools/bench/vision.py (full solve ~100 ms,
-tracking ~9 ms) plus a few ms of transport."""
+VISION_LATENCY_S = {"ellipse": 0.15, "lowrank": 0.15, "track": 0.09, "none": 0.09}
+"""Capture to publication per stage, s: the service's medians on full 2048 x 1536 frames at the
+standard path's ranges, 1-4 m, with the pixel fit (measured on the 2-core development machine: full
+solve 124-309 ms, tracking 44-170 ms, the longest at 1 m), plus a few ms of transport."""
+MIN_LATENCY_NS = round(min(VISION_LATENCY_S.values()) * 1e9)
 TICK_NS = 20_000_000
 FEEDBACK_WAIT_S = 60.0
 """How long (wall clock) a cycle waits for the drives' answers to its SYNC: on a stepped clock the
 loop goes on only once they answered. At 5 s a loaded machine once starved the drives' thread past
 it, and trial 15 of 50 faulted on a following error that was no more than stale feedback (its rerun
 landed at 0.067 mm)."""
-CAMERA_RATE_HZ = 2.0
-"""The simulated camera's frame rate (a real one gives 10-30 Hz; here each simulated frame costs
-tens of ms of rendering and measuring)."""
 
 
 def sensor_window(base: CellConfig) -> dict:
@@ -103,16 +105,21 @@ class SimCamera:
     """Camera, vision service and the hand-over of poses, run from the stepped clock's tick."""
 
     def __init__(
-        self, cfg: CellConfig, gw: Gateway, clock: SteppedClock, plant: CellPlant, seed: int, corrected: bool
+        self,
+        cfg: CellConfig,
+        gw: Gateway,
+        clock: SteppedClock,
+        plant: CellPlant,
+        worker: VisionWorker,
+        corrected: bool,
     ):
         self.cfg, self.gw, self.clock, self.plant, self.corrected = cfg, gw, clock, plant, corrected
-        self.rng = np.random.default_rng(seed)
-        self.effects = Effects(supersample=4)
-        self.vision = VisionService(cfg)
+        self.worker = worker
         self.period_ns = round(1e9 / cfg.camera.rate_hz)
         self.next_frame_ns = 0
         self.next_tick_ns = 0
         self.seq = 0
+        self.taken: deque[tuple[int, int, Future]] = deque()  # frames with the worker, oldest first
         self.due: list[tuple[int, int, dict]] = []
         self.frames = 0
         self.started = False
@@ -130,29 +137,33 @@ class SimCamera:
             return  # this snapshot was stamped before the epoch: begin with the next one
         rel = now_ns - self.clock.epoch_ns
         t = self.clock.stamp()
+        self._collect(rel)
         while self.due and self.due[0][0] <= rel:
             _, _, message = heapq.heappop(self.due)
             corrector.handle(message, t)
         if self.corrected and rel >= self.next_frame_ns:
             self.next_frame_ns = max(self.next_frame_ns, rel) + self.period_ns
-            self._frame(rel, t, snap)
+            self._frame(rel, snap)
         if rel >= self.next_tick_ns:
             self.next_tick_ns = rel + TICK_NS
             corrector.tick(t)
 
-    def _frame(self, rel_ns: int, t: float, snap) -> None:
-        counts = np.array(snap.actual)
-        q = self.plant.platform.joints.from_counts(counts)
-        img = render_frame(self.cfg, self.plant.target_in_B(q), self.rng, self.effects)
-        h, w = img.shape
-        meta = CameraFrame(
-            stamp=snap.actual_stamp, seq=self.seq, width=w, height=h
-        )  # when the axes were there
+    def _frame(self, rel_ns: int, snap) -> None:
+        q = self.plant.platform.joints.from_counts(np.array(snap.actual))
+        # stamped when the axes were there
+        future = self.worker.submit(self.seq, self.plant.target_in_B(q), snap.actual_stamp)
+        self.taken.append((rel_ns, self.seq, future))
         self.seq += 1
-        pose = self.vision.handle(meta, img)
-        self.frames += 1
-        latency_ns = round(VISION_LATENCY_S[pose.stage] * 1e9)
-        heapq.heappush(self.due, (rel_ns + latency_ns, self.seq, pose.model_dump()))
+
+    def _collect(self, rel_ns: int) -> None:
+        """The poses of frames taken at least the shortest latency ago, each due at its frame's time
+        plus its stage's latency: the worker's answer is awaited here, the simulated clock standing
+        still meanwhile."""
+        while self.taken and self.taken[0][0] + MIN_LATENCY_NS <= rel_ns:
+            taken_ns, seq, future = self.taken.popleft()
+            pose = future.result()
+            self.frames += 1
+            heapq.heappush(self.due, (taken_ns + round(VISION_LATENCY_S[pose["stage"]] * 1e9), seq, pose))
 
 
 def run_sim(
@@ -170,12 +181,20 @@ def run_sim(
         workdir.mkdir(parents=True, exist_ok=True)
         cfg = sim_config(base, workdir)
         plant = CellPlant(cfg, error)
+        worker = VisionWorker(cfg, seed)  # its start-up runs beside the gateway's
         clock = SteppedClock()
-        drives = DriveSet(cfg, can.Bus(interface="virtual", channel=cfg.can.channel)).start(clock=False)
-        gw = Gateway(cfg, bus=can.Bus(interface="virtual", channel=cfg.can.channel), clock=clock)
+        drives = DriveSet(cfg, open_bus(cfg.can)).start(clock=False)
+        gw = Gateway(cfg, bus=open_bus(cfg.can), clock=clock)
         gw.loop.feedback_wait_s = FEEDBACK_WAIT_S
-        camera = SimCamera(cfg, gw, clock, plant, seed, corrected)
-        clock.on_tick = camera.on_tick
+        camera = SimCamera(cfg, gw, clock, plant, worker, corrected)
+        turns = Turns(gw)
+        gw.motion = TurnMotion(gw, turns)
+
+        def on_tick(now_ns: int) -> None:
+            camera.on_tick(now_ns)
+            turns.tick()
+
+        clock.on_tick = on_tick
         gw.normals = _lasers(cfg, gw, plant)
         wall0 = time.monotonic()
         try:
@@ -185,7 +204,11 @@ def run_sim(
             started = gw.command("start", StartRequest())
             kind = "corrected" if corrected else "uncorrected"
             log(f"{kind} run (simulated time): job {started['job']} started")
-            status = _wait_end(gw, cfg, timeout_s, log)
+            # the cell is this thread's from the job's end on: the loop stands while it is not moving
+            turns.run_until(
+                lambda: _ended(gw.loop.snapshot_now, gw.corrector, cfg), timeout_s, _progress(gw, log)
+            )
+            status = gw.status()
             drilling = None
             if corrected and status["job"] and status["job"]["state"] == "completed":
                 sim0 = clock.stamp()
@@ -196,9 +219,12 @@ def run_sim(
                     result = {"converged": False, "reason": str(exc), "steps": []}
                 q = plant.platform.joints.from_counts(np.array(gw.loop.snapshot_now.actual))
                 drilling = drilling_figures(plant, result, q, clock.stamp() - sim0)
+            last_cycle = gw.loop.snapshot_now.cycle  # the loop stands: what follows is shutting down
         finally:
+            turns.release()
             gw.close()
             drives.stop()
+            worker.close()
         wall = time.monotonic() - wall0
         counts = np.array([status["axes"][n]["actual_counts"] for n in AXIS_NAMES])
         q_end = plant.platform.joints.from_counts(counts)
@@ -207,9 +233,11 @@ def run_sim(
         # from the job's start: the start-up before it takes as many cycles as the machine allows
         running = np.flatnonzero(cycles["state"] == STATES.index("RUNNING"))
         cycles = cycles[running[0] :] if len(running) else cycles
+        cycles = cycles[cycles["cycle"] <= last_cycle]
         c = status["corrections"]
         job = status["job"]
-        simulated = float(cycles["t_s"][-1] - cycles["t_s"][0]) if len(cycles) else 0.0
+        # by cycle count: t_s is a difference of large floats, its last digits vary with the start-up
+        simulated = int(cycles["cycle"][-1] - cycles["cycle"][0]) * cfg.cycle_s if len(cycles) else 0.0
         return {
             "final_position_error_mm": distance,
             "final_angle_error_deg": angle,
@@ -252,32 +280,29 @@ def _lasers(cfg: CellConfig, gw: Gateway, plant: CellPlant) -> PanelLaser:
     return PanelLaser(sensors, estimator, plant.drilling_panel(), tool.rotation, tool.position, pose_now)
 
 
-def _wait_end(gw: Gateway, cfg: CellConfig, timeout_s: float, log) -> dict:
-    """Wait (wall clock) until the job and its final alignment have ended; the last status.
-
-    It polls the loop's snapshot, not the full status (whose cycle statistics would take the CPU
-    from the simulation)."""
-    deadline = time.monotonic() + timeout_s
+def _progress(gw: Gateway, log):
+    """The progress line, shown about every 0.2 s of wall time while the job runs."""
     line = ProgressLine(log)
-    while time.monotonic() < deadline:
-        snap, corrections = gw.loop.snapshot_now, gw.corrector.status()
-        if _ended(snap, corrections, cfg):
-            return gw.status()
+
+    def show() -> None:
+        snap = gw.loop.snapshot_now
         job = snap.job
         if job is not None:
             pb = snap.playback
             progress = pb.progress if pb is not None and snap.job is gw.loop.job else 1.0
-            line.show(job.phase, len(job.plans), progress, corrections["applied"])
-        time.sleep(0.2)
-    raise TimeoutError(f"the simulated job did not end within {timeout_s:g} s of wall time")
+            line.show(job.phase, len(job.plans), progress, gw.corrector.status()["applied"])
+
+    return show
 
 
-def _ended(snap, corrections: dict, cfg: CellConfig) -> bool:
+def _ended(snap, corrector, cfg: CellConfig) -> bool:
+    """The job and its final alignment have ended (checked by the loop at every tick)."""
     job = snap.job
     if snap.fault is not None or (job is not None and job.state in ("aborted", "faulted")):
         return True
     if job is None or job.state != "completed" or snap.state != "IDLE":
         return False
+    corrections = corrector.status()
     final, estimate = corrections.get("final"), corrections.get("estimate") or {}
     if not (cfg.correction.final_align and estimate.get("trusted")):
         return True
