@@ -14,6 +14,7 @@ import pytest
 
 from cellgate.demo.plant import CalibrationError
 from cellgate.demo.simtime import run_sim
+from cellgate.demo.simvision import VisionWorker, VisionWorkerError
 from gateway.config import load_config
 from tools.bench import closed_loop
 
@@ -47,3 +48,21 @@ def test_the_final_alignment_at_rest_lands_what_the_path_did_not_correct():
     assert final["state"] == "done" and 1 <= final["moves"] <= cfg.correction.final_max_moves, final
     assert run["final_position_error_mm"] <= 0.5 and run["final_angle_error_deg"] <= 0.05
     assert run["limit_violations"] == 0
+
+
+def test_the_vision_worker_names_a_failed_frame_and_a_death(tmp_path):
+    """A frame the worker cannot render comes back as a one-line error naming it; a dead worker
+    is named as such, not a hang."""
+    cfg = load_config()
+    worker = VisionWorker(cfg, seed=1)
+    try:
+        worker.submit(0, [float("nan")] * 6, 1.0)
+        with pytest.raises(VisionWorkerError, match=r"frame 0: ValueError: pose must be 6 finite numbers"):
+            worker.next_pose()
+        worker.proc.kill()
+        worker.proc.wait()
+        with pytest.raises(VisionWorkerError, match="the vision worker died"):
+            worker.submit(1, [3000.0, 0, 0, 0, 0, 0], 2.0)
+            worker.next_pose()
+    finally:
+        worker.close()

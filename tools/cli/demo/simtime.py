@@ -31,7 +31,6 @@ import tempfile
 import time
 import uuid
 from collections import deque
-from concurrent.futures import Future
 from pathlib import Path
 
 import numpy as np
@@ -55,7 +54,7 @@ from vision.laser.sim import PanelLaser
 from .cell import CAMERA_RATE_HZ, ProgressLine, drilling_figures, record_figures
 from .plant import CalibrationError, CellPlant, drilling_tool
 from .simturns import TurnMotion, Turns
-from .simvision import VisionWorker
+from .simvision import VisionWorker, VisionWorkerError
 
 VISION_LATENCY_S = {"ellipse": 0.15, "lowrank": 0.15, "track": 0.09, "none": 0.09}
 """Capture to publication per stage, s: the service's medians on full 2048 x 1536 frames at the
@@ -119,7 +118,8 @@ class SimCamera:
         self.next_frame_ns = 0
         self.next_tick_ns = 0
         self.seq = 0
-        self.taken: deque[tuple[int, int, Future]] = deque()  # frames with the worker, oldest first
+        self.taken: deque[tuple[int, int]] = deque()  # (taken at, seq) of frames with the worker
+        self.failure: VisionWorkerError | None = None
         self.due: list[tuple[int, int, dict]] = []
         self.frames = 0
         self.started = False
@@ -141,7 +141,7 @@ class SimCamera:
         while self.due and self.due[0][0] <= rel:
             _, _, message = heapq.heappop(self.due)
             corrector.handle(message, t)
-        if self.corrected and rel >= self.next_frame_ns:
+        if self.corrected and self.failure is None and rel >= self.next_frame_ns:
             self.next_frame_ns = max(self.next_frame_ns, rel) + self.period_ns
             self._frame(rel, snap)
         if rel >= self.next_tick_ns:
@@ -151,17 +151,25 @@ class SimCamera:
     def _frame(self, rel_ns: int, snap) -> None:
         q = self.plant.platform.joints.from_counts(np.array(snap.actual))
         # stamped when the axes were there
-        future = self.worker.submit(self.seq, self.plant.target_in_B(q), snap.actual_stamp)
-        self.taken.append((rel_ns, self.seq, future))
+        try:
+            self.worker.submit(self.seq, self.plant.target_in_B(q), snap.actual_stamp)
+        except VisionWorkerError as exc:
+            self.failure = exc
+            return
+        self.taken.append((rel_ns, self.seq))
         self.seq += 1
 
     def _collect(self, rel_ns: int) -> None:
         """The poses of frames taken at least the shortest latency ago, each due at its frame's time
         plus its stage's latency: the worker's answer is awaited here, the simulated clock standing
         still meanwhile."""
-        while self.taken and self.taken[0][0] + MIN_LATENCY_NS <= rel_ns:
-            taken_ns, seq, future = self.taken.popleft()
-            pose = future.result()
+        while self.failure is None and self.taken and self.taken[0][0] + MIN_LATENCY_NS <= rel_ns:
+            taken_ns, seq = self.taken.popleft()
+            try:
+                pose = self.worker.next_pose()
+            except VisionWorkerError as exc:  # no more frames; the run ends with it (run_sim)
+                self.failure = exc
+                return
             self.frames += 1
             heapq.heappush(self.due, (taken_ns + round(VISION_LATENCY_S[pose["stage"]] * 1e9), seq, pose))
 
@@ -183,8 +191,8 @@ def run_sim(
         plant = CellPlant(cfg, error)
         worker = VisionWorker(cfg, seed)  # its start-up runs beside the gateway's
         clock = SteppedClock()
-        drives = DriveSet(cfg, open_bus(cfg.can)).start(clock=False)
-        gw = Gateway(cfg, bus=open_bus(cfg.can), clock=clock)
+        drives = DriveSet(cfg, lambda: open_bus(cfg.can)).start(clock=False)  # both open and shut down
+        gw = Gateway(cfg, clock=clock)  # their buses: the sim's private channel
         gw.loop.feedback_wait_s = FEEDBACK_WAIT_S
         camera = SimCamera(cfg, gw, clock, plant, worker, corrected)
         turns = Turns(gw)
@@ -206,8 +214,10 @@ def run_sim(
             log(f"{kind} run (simulated time): job {started['job']} started")
             # the cell is this thread's from the job's end on: the loop stands while it is not moving
             turns.run_until(
-                lambda: _ended(gw.loop.snapshot_now, gw.corrector, cfg), timeout_s, _progress(gw, log)
+                lambda: _ended(gw.loop.snapshot_now, gw.corrector, cfg), timeout_s, _progress(gw, camera, log)
             )
+            if camera.failure is not None:
+                raise camera.failure
             status = gw.status()
             drilling = None
             if corrected and status["job"] and status["job"]["state"] == "completed":
@@ -280,11 +290,14 @@ def _lasers(cfg: CellConfig, gw: Gateway, plant: CellPlant) -> PanelLaser:
     return PanelLaser(sensors, estimator, plant.drilling_panel(), tool.rotation, tool.position, pose_now)
 
 
-def _progress(gw: Gateway, log):
-    """The progress line, shown about every 0.2 s of wall time while the job runs."""
+def _progress(gw: Gateway, camera: SimCamera, log):
+    """The progress line, shown about every 0.2 s of wall time while the job runs; a failure of the
+    vision worker ends the run."""
     line = ProgressLine(log)
 
     def show() -> None:
+        if camera.failure is not None:
+            raise camera.failure
         snap = gw.loop.snapshot_now
         job = snap.job
         if job is not None:

@@ -3,59 +3,94 @@
 Rendering a frame and measuring it cost about as much wall time as the loop's simulation of the
 frame period: in the loop's thread they halved the run's speed. Here one worker process renders
 and measures the frames in the order they were taken, while the loop goes on simulating; the loop
-waits for a pose only at the simulated time it is due (SimCamera.on_tick). The worker's frames and
-poses depend on nothing but the seed, the frame's seq and its pose, so a run stays deterministic:
-the noise of frame `seq` is drawn from `default_rng([seed, seq])`, and the vision service sees the
-frames in the same order every time.
+waits for a pose only at the simulated time it may be due (SimCamera.on_tick). The worker's frames
+and poses depend on nothing but the seed, the frame's seq and its pose, so a run stays
+deterministic: the noise of frame `seq` is drawn from `default_rng([seed, seq])`, and the vision
+service sees the frames in the same order every time.
 
-The worker is spawned, not forked: the gateway's threads may be running when it starts.
+The worker is `python -m cellgate.demo.simvision`, talking pickles over its stdin and stdout, not
+a multiprocessing child: a fork would copy the gateway's threads' locks, and a spawn re-imports the
+caller's main script (which breaks a script without a `__main__` guard).
 """
 
 from __future__ import annotations
 
-import multiprocessing
-from concurrent.futures import Future, ProcessPoolExecutor
+import pickle
+import subprocess
+import sys
 
 import numpy as np
 
 from gateway.config import CellConfig
 
-_worker: dict = {}
+
+class VisionWorkerError(RuntimeError):
+    """The worker process failed or died; the message says how."""
 
 
 class VisionWorker:
-    """One process that renders and measures frames, in submission order."""
+    """One process that renders and measures frames; poses come back in the order frames went in."""
 
     def __init__(self, cfg: CellConfig, seed: int):
-        self.pool = ProcessPoolExecutor(
-            max_workers=1,
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=_start,
-            initargs=(cfg, seed),
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "cellgate.demo.simvision"], stdin=subprocess.PIPE, stdout=subprocess.PIPE
         )
-        self.pool.submit(int)  # start the process now: its imports take a second or two
+        self._send((cfg, seed))  # it imports and builds the service while the gateway starts
 
-    def submit(self, seq: int, pose_B: np.ndarray, stamp: float) -> Future:
-        """The VisionPose (as a dict) of frame `seq`, the target at `pose_B` (frame B), taken at `stamp`."""
-        return self.pool.submit(_measure, seq, [float(v) for v in pose_B], stamp)
+    def submit(self, seq: int, pose_B: np.ndarray, stamp: float) -> None:
+        """Frame `seq`: the target at `pose_B` (frame B), taken at `stamp`."""
+        self._send((seq, [float(v) for v in pose_B], stamp))
+
+    def next_pose(self) -> dict:
+        """The VisionPose (as a dict) of the oldest frame submitted and not yet returned (waits)."""
+        try:
+            reply = pickle.load(self.proc.stdout)
+        except (EOFError, pickle.UnpicklingError) as exc:
+            raise VisionWorkerError(f"the vision worker died (exit code {self.proc.poll()})") from exc
+        if "error" in reply:
+            raise VisionWorkerError(f"the vision worker failed: {reply['error']}")
+        return reply
 
     def close(self) -> None:
-        self.pool.shutdown(wait=True, cancel_futures=True)
+        if self.proc.poll() is None:
+            self.proc.stdin.close()  # end of input: the worker exits
+            try:
+                self.proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.proc.stdout.close()
+
+    def _send(self, item) -> None:
+        try:
+            pickle.dump(item, self.proc.stdin)
+            self.proc.stdin.flush()
+        except (BrokenPipeError, OSError) as exc:
+            raise VisionWorkerError(f"the vision worker died (exit code {self.proc.poll()})") from exc
 
 
-def _start(cfg: CellConfig, seed: int) -> None:
-    from vision.render import Effects
+def serve(stdin=sys.stdin.buffer, stdout=sys.stdout.buffer) -> None:
+    """The worker: (cfg, seed), then frames (seq, pose_B, stamp), one reply each, until end of input."""
+    from gateway.messaging.vision import CameraFrame
+    from vision.render import Effects, render_frame
     from vision.service import VisionService
 
-    _worker.update(cfg=cfg, seed=seed, vision=VisionService(cfg), effects=Effects(supersample=4))
+    cfg, seed = pickle.load(stdin)
+    vision, effects = VisionService(cfg), Effects(supersample=4)
+    while True:
+        try:
+            seq, pose_B, stamp = pickle.load(stdin)
+        except EOFError:
+            return
+        try:
+            img = render_frame(cfg, pose_B, np.random.default_rng([seed, seq]), effects)
+            h, w = img.shape
+            reply = vision.handle(CameraFrame(stamp=stamp, seq=seq, width=w, height=h), img).model_dump()
+        except Exception as exc:
+            reply = {"error": f"frame {seq}: {type(exc).__name__}: {exc}"}
+        pickle.dump(reply, stdout)
+        stdout.flush()
 
 
-def _measure(seq: int, pose_B: list[float], stamp: float) -> dict:
-    from gateway.messaging.vision import CameraFrame
-    from vision.render import render_frame
-
-    rng = np.random.default_rng([_worker["seed"], seq])
-    img = render_frame(_worker["cfg"], pose_B, rng, _worker["effects"])
-    h, w = img.shape
-    pose = _worker["vision"].handle(CameraFrame(stamp=stamp, seq=seq, width=w, height=h), img)
-    return pose.model_dump()
+if __name__ == "__main__":
+    serve()
