@@ -38,6 +38,7 @@ SECTORS = 16
 BAND_SIGMAS = 3.0  # the band around each edge reaches this many blur sigmas (plus BAND_EXTRA_PX)
 BAND_EXTRA_PX = 1.5
 REJECT_SIGMAS = 3.5
+SATURATED_SIGMAS = 8.5  # ndtr(8.5) is 1 - 1e-17: an edge this far from a pixel is a step there
 MAX_PIXELS = 200000  # bounds the time on larger sensors; the shipped camera never reaches it
 EDGE_ERROR_PX = 0.0015  # independent edge-position error per zone (print, lens, edge model), px
 ZONE_OUTLIER_SHARE = 0.02  # noise alone puts 0.05 % of pixels beyond 3.5 sigma
@@ -103,8 +104,8 @@ class _Pixels:
             uv.append(cam.project(plane.points(R, PHI)).reshape(-1, 2))
         uv = np.rint(np.concatenate(uv)).astype(np.int64)
         h, w = img_shape
-        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-        key = np.unique(uv[inside, 1] * w + uv[inside, 0])
+        uv = uv[(uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)]
+        key = _distinct_pixels(uv, w)
         if key.size > MAX_PIXELS:  # near range: a regular subset keeps the time bounded
             key = key[:: int(np.ceil(key.size / MAX_PIXELS))]
         self.v, self.u = np.divmod(key, w)
@@ -119,19 +120,52 @@ class _Pixels:
 
     def polar(self, plane: PlanePose) -> tuple[np.ndarray, np.ndarray]:
         """Target radius (mm) and angle (rad) where each pixel's ray meets the plane."""
-        t = (plane.X0 @ plane.n) / (self.rays @ plane.n)
-        d = t[:, None] * self.rays - plane.X0
-        a, b = d @ plane.e1, d @ plane.e2
+        a, b = self._in_plane(plane)
         return np.hypot(a, b), np.arctan2(b, a)
 
+    def radius(self, plane: PlanePose) -> np.ndarray:
+        """Target radius (mm) alone (the finite differences need no angle)."""
+        return np.hypot(*self._in_plane(plane))
 
-def _profile(rho: np.ndarray, edges: np.ndarray, sigma_mm: float):
-    """Blurred ring profile P(rho) (0 black .. 1 white), dP/drho (1/mm) and dP/d ln(sigma)."""
-    x = (rho[:, None] - edges) / sigma_mm + sigma_mm / (2 * edges)
+    def _in_plane(self, plane: PlanePose) -> tuple[np.ndarray, np.ndarray]:
+        t = (plane.X0 @ plane.n) / (self.rays @ plane.n)
+        d = t[:, None] * self.rays - plane.X0
+        return d @ plane.e1, d @ plane.e2
+
+
+def _distinct_pixels(uv: np.ndarray, width: int) -> np.ndarray:
+    """Sorted distinct flat indices v * width + u of pixels (N, 2): a mask over their bounding box,
+    several times faster than np.unique on the band's samples (each pixel is hit about six times)."""
+    if not len(uv):
+        return np.zeros(0, np.int64)
+    lo = uv.min(axis=0)
+    span = uv.max(axis=0) - lo + 1
+    mask = np.zeros(int(span[1]) * int(span[0]), bool)
+    mask[(uv[:, 1] - lo[1]) * span[0] + (uv[:, 0] - lo[0])] = True
+    dv, du = np.divmod(np.flatnonzero(mask), span[0])
+    return (dv + lo[1]) * width + (du + lo[0])
+
+
+def _profile(rho: np.ndarray, nearest: np.ndarray, edges: np.ndarray, sigma_mm: float, use: np.ndarray):
+    """Blurred ring profile P(rho) (0 black .. 1 white), dP/drho (1/mm) and dP/d ln(sigma).
+
+    Each pixel is evaluated on its nearest edge and as many neighbours as it takes for every edge
+    left out to be SATURATED_SIGMAS away from every pixel in use: there an edge's blurred step is
+    0 or 1 to double precision, so the edges below the window add their signs and the ones above
+    nothing. Pixels not in use get the same formula (finite values; the fit gives them no weight)."""
     sign = np.where(np.arange(edges.size) % 2 == 0, 1.0, -1.0)
+    offset = rho - edges[nearest]
+    reach = SATURATED_SIGMAS * sigma_mm + float(np.max(np.abs(offset[use]), initial=0.0))
+    gap = float(np.min(np.diff(edges), initial=np.inf))
+    m = min(max(int(np.ceil(reach / gap)) - 1, 0), edges.size - 1)
+    k = nearest[:, None] + np.arange(-m, m + 1)
+    s = np.where((k >= 0) & (k < edges.size), sign[np.clip(k, 0, edges.size - 1)], 0.0)
+    r = edges[np.clip(k, 0, edges.size - 1)]
+    x = (rho[:, None] - r) / sigma_mm + sigma_mm / (2 * r)
     pdf = np.exp(-0.5 * x * x) / np.sqrt(2 * np.pi)
-    dx_dls = -(rho[:, None] - edges) / sigma_mm + sigma_mm / (2 * edges)
-    return ndtr(x) @ sign, pdf @ sign / sigma_mm, (pdf * dx_dls) @ sign
+    dx_dls = -(rho[:, None] - r) / sigma_mm + sigma_mm / (2 * r)
+    below = np.concatenate([[0.0], np.cumsum(sign)])[np.clip(nearest - m, 0, edges.size)]
+    return below + (s * ndtr(x)).sum(axis=1), (s * pdf).sum(axis=1) / sigma_mm, (s * pdf * dx_dls).sum(axis=1)
 
 
 def _zone_fit(zone, n_zones, w, basis, columns):
@@ -174,17 +208,17 @@ def fit_pixels(
         sigma_mm = sigma_px / px_per_mm
         rho, phi = pix.polar(plane)
         use = rho < pix.max_rho
-        nearest = np.argmin(np.abs(rho[:, None] - edges), axis=1)
+        nearest = np.searchsorted(0.5 * (edges[1:] + edges[:-1]), rho)  # argmin |rho - edge|, ties low
         sector = np.floor((phi + np.pi) / (2 * np.pi) * SECTORS).astype(int) % SECTORS
         zone = nearest * SECTORS + sector
         n_zones = edges.size * SECTORS
         t = ((phi + np.pi) / (2 * np.pi) * SECTORS) % 1.0 - 0.5
-        p, dp_drho, dp_dls = _profile(rho, edges, sigma_mm)
+        p, dp_drho, dp_dls = _profile(rho, nearest, edges, sigma_mm, use)
         dp = np.empty((rho.size, POSE_PARAMS + 1))
         for i in range(POSE_PARAMS):
             step = np.zeros(POSE_PARAMS)
             step[i] = _EPS[i]
-            dp[:, i] = dp_drho * (pix.polar(apply(plane, step, cam))[0] - rho) / _EPS[i]
+            dp[:, i] = dp_drho * (pix.radius(apply(plane, step, cam)) - rho) / _EPS[i]
         dp[:, -1] = dp_dls
         basis = np.stack([np.ones_like(t), t, p, t * p], axis=-1)
         w = use.astype(float)
