@@ -13,15 +13,18 @@ Every cycle, in the loop's thread (SteppedClock.on_tick, right before the cycle'
   modelled from the service's measured times (VISION_LATENCY_S per stage), not from this
   machine's, so the outcome does not depend on how busy the machine is; the loop waits for the
   worker only when a pose may be due;
-- the Corrector's tick runs every TICK_NS of simulated time (the final alignment's steps).
+- the Corrector's tick runs every TICK_NS of simulated time (the final alignment's steps);
+- from the job's end on, the loop and this module's driver (the drilling alignment) take turns
+  (simturns.Turns), so the driver's work takes no simulated time.
 
 The camera renders and the vision service measures a centred window of the sensor that holds the
 target over the whole path (`sensor_window`): the same camera, seven times fewer pixels than the
 full frame (the rest of a simulated frame is background).
 
 Wall-clock supervision (heartbeat ages, the drives' SYNC-loss watchdog) is meaningless in simulated
-time, where a cycle that renders a frame takes 0.1 s of wall time and none of simulated time: those
-windows are opened wide; everything the loop decides on its own clock runs as in the daemon.
+time, where a cycle that waits for the vision worker takes 0.1 s of wall time and none of simulated
+time: those windows are opened wide; everything the loop decides on its own clock runs as in the
+daemon.
 """
 
 from __future__ import annotations
@@ -189,11 +192,11 @@ def run_sim(
         workdir.mkdir(parents=True, exist_ok=True)
         cfg = sim_config(base, workdir)
         plant = CellPlant(cfg, error)
-        worker = VisionWorker(cfg, seed)  # its start-up runs beside the gateway's
         clock = SteppedClock()
         drives = DriveSet(cfg, lambda: open_bus(cfg.can)).start(clock=False)  # both open and shut down
         gw = Gateway(cfg, clock=clock)  # their buses: the sim's private channel
         gw.loop.feedback_wait_s = FEEDBACK_WAIT_S
+        worker = VisionWorker(cfg, seed)  # its start-up runs beside the gateway's configure()
         camera = SimCamera(cfg, gw, clock, plant, worker, corrected)
         turns = Turns(gw)
         gw.motion = TurnMotion(gw, turns)
