@@ -47,23 +47,19 @@ class Turns:
                     break
                 self._cond.wait(POLL_S)
 
-    def run_until(
-        self, until: Callable[[object], bool], timeout_s: float, waiting: Callable[[], None]
-    ) -> None:
-        """Driver: the loop runs until `until(snapshot)` holds at one of its ticks, then stands still.
+    def run_until(self, until: Callable[[], bool], timeout_s: float, waiting: Callable[[], None]) -> None:
+        """Driver: the loop runs until `until()` holds at one of its ticks, then stands still.
         `waiting` is called about every 0.2 s meanwhile; TimeoutError after `timeout_s` (wall)."""
         self.hand_over(until)
         self.wait_turn(timeout_s, waiting)
 
     def hand_over(self, until: Callable[[], bool]) -> None:
-        """Driver: from now on the loop may run (at once if it is not standing, else once a command
-        is submitted) until `until` holds."""
+        """Driver: the loop runs (at once, or if it stands, from the next command the driver
+        submits) until `until()` holds."""
         with self._cond:
             self._until = until
-            if not self.gw.loop.commands_waiting and self._driver_turn:
-                return  # standing: the command the driver submits next releases it
-            self._driver_turn = False
-            self._cond.notify_all()
+            if not self._driver_turn:
+                self._cond.notify_all()
 
     def wait_turn(self, timeout_s: float, waiting: Callable[[], None] = lambda: None) -> None:
         deadline = time.monotonic() + timeout_s
