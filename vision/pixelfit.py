@@ -134,8 +134,9 @@ class _Pixels:
 
 
 def _distinct_pixels(uv: np.ndarray, width: int) -> np.ndarray:
-    """Sorted distinct flat indices v * width + u of pixels (N, 2): a mask over their bounding box,
-    several times faster than np.unique on the band's samples (each pixel is hit about six times)."""
+    """Sorted distinct flat indices v * width + u of pixels (N, 2), from a mask over their bounding
+    box rather than np.unique of the band's samples (at 0.4 px spacing each pixel is hit about six
+    times)."""
     if not len(uv):
         return np.zeros(0, np.int64)
     lo = uv.min(axis=0)

@@ -50,7 +50,7 @@ def test_the_final_alignment_at_rest_lands_what_the_path_did_not_correct():
     assert run["limit_violations"] == 0
 
 
-def test_the_vision_worker_names_a_failed_frame_and_a_death(tmp_path):
+def test_the_vision_worker_names_a_failed_frame_and_a_death():
     """A frame the worker cannot render comes back as a one-line error naming it; a dead worker
     is named as such, not a hang."""
     cfg = load_config()
