@@ -22,9 +22,10 @@ import sys
 import numpy as np
 
 from gateway.config import CellConfig
+from gateway.errors import CellgateError
 
 
-class VisionWorkerError(RuntimeError):
+class VisionWorkerError(CellgateError, RuntimeError):
     """The worker process failed or died; the message says how."""
 
 
