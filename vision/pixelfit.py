@@ -160,8 +160,9 @@ def _profile(rho: np.ndarray, nearest: np.ndarray, edges: np.ndarray, sigma_mm: 
     gap = float(np.min(np.diff(edges), initial=np.inf))
     m = min(max(int(np.ceil(reach / gap)) - 1, 0), edges.size - 1)
     k = nearest[:, None] + np.arange(-m, m + 1)
-    s = np.where((k >= 0) & (k < edges.size), sign[np.clip(k, 0, edges.size - 1)], 0.0)
-    r = edges[np.clip(k, 0, edges.size - 1)]
+    kc = np.clip(k, 0, edges.size - 1)
+    s = np.where(k == kc, sign[kc], 0.0)  # 0 for the window's places beyond the first or last edge
+    r = edges[kc]
     x = (rho[:, None] - r) / sigma_mm + sigma_mm / (2 * r)
     pdf = np.exp(-0.5 * x * x) / np.sqrt(2 * np.pi)
     dx_dls = -(rho[:, None] - r) / sigma_mm + sigma_mm / (2 * r)

@@ -56,10 +56,8 @@ class Turns:
     def hand_over(self, until: Callable[[], bool]) -> None:
         """Driver: the loop runs (at once, or if it stands, from the next command the driver
         submits) until `until()` holds."""
-        with self._cond:
+        with self._cond:  # a running loop reads it at its next tick; a standing one polls
             self._until = until
-            if not self._driver_turn:
-                self._cond.notify_all()
 
     def wait_turn(self, timeout_s: float, waiting: Callable[[], None] = lambda: None) -> None:
         deadline = time.monotonic() + timeout_s

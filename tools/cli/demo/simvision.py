@@ -70,8 +70,11 @@ class VisionWorker:
             raise VisionWorkerError(f"the vision worker died (exit code {self.proc.poll()})") from exc
 
 
-def serve(stdin=sys.stdin.buffer, stdout=sys.stdout.buffer) -> None:
-    """The worker: (cfg, seed), then frames (seq, pose_B, stamp), one reply each, until end of input."""
+def serve(stdin=None, stdout=None) -> None:
+    """The worker: (cfg, seed), then frames (seq, pose_B, stamp), one reply each, until end of input
+    (default: this process's stdin and stdout, looked up here: a parent without a stdin imports us)."""
+    stdin = stdin or sys.stdin.buffer
+    stdout = stdout or sys.stdout.buffer
     from gateway.messaging.vision import CameraFrame
     from vision.render import Effects, render_frame
     from vision.service import VisionService
