@@ -102,6 +102,9 @@ class RunRecord:
         self._flushed = 0
         self._queue: list[dict] = []
         self._lock = threading.Lock()
+        self._flushing = threading.Lock()
+        """Held through a whole flush: the writer thread's and a caller's flush (a test, close())
+        would otherwise both write the rows since `_flushed`, and the file would hold them twice."""
         self._stop = threading.Event()
         self._flush_s = cfg.gateway.record_flush_s
         self._thread = threading.Thread(target=self._writer, name="record-writer", daemon=True)
@@ -123,30 +126,31 @@ class RunRecord:
 
     # -- writer thread ------------------------------------------------------------------------
     def flush(self) -> None:
-        with self._lock:
-            events, self._queue = self._queue, []
-            end = self.written
-        cap = len(self.ring)
-        start = max(self._flushed, end - cap)  # rows overwritten before a flush are lost (counted)
-        if start > self._flushed:
-            events.append(
-                {
-                    "t": time.monotonic(),
-                    "wall": time.time(),
-                    "kind": "record_overflow",
-                    "lost_rows": start - self._flushed,
-                }
-            )
-        while start < end:
-            i = start % cap
-            j = min(cap, i + (end - start))
-            self._cycles.write(self.ring[i:j].tobytes())
-            start += j - i
-        self._flushed = end
-        for item in events:
-            self._events.write(json.dumps(item, allow_nan=False, default=str) + "\n")
-        self._cycles.flush()
-        self._events.flush()
+        with self._flushing:
+            with self._lock:
+                events, self._queue = self._queue, []
+                end = self.written
+            cap = len(self.ring)
+            start = max(self._flushed, end - cap)  # rows overwritten before a flush are lost (counted)
+            if start > self._flushed:
+                events.append(
+                    {
+                        "t": time.monotonic(),
+                        "wall": time.time(),
+                        "kind": "record_overflow",
+                        "lost_rows": start - self._flushed,
+                    }
+                )
+            while start < end:
+                i = start % cap
+                j = min(cap, i + (end - start))
+                self._cycles.write(self.ring[i:j].tobytes())
+                start += j - i
+            self._flushed = end
+            for item in events:
+                self._events.write(json.dumps(item, allow_nan=False, default=str) + "\n")
+            self._cycles.flush()
+            self._events.flush()
 
     def _writer(self) -> None:
         while not self._stop.wait(self._flush_s):

@@ -253,6 +253,7 @@ class RtLoop:
         self._events: deque[tuple] = deque()
         self._events_wake = threading.Event()
         self._events_stop = False
+        self._events_flushing = threading.Lock()
         self._writer = threading.Thread(target=self._write_events, name="loop-events", daemon=True)
         self._writer.start()
 
@@ -272,14 +273,16 @@ class RtLoop:
                 return
 
     def flush_events(self) -> None:
-        """Write out the queued events (the writer thread does it every 50 ms)."""
-        while self._events:
-            kind, t, wall, fields = self._events.popleft()
-            if self.record is not None:
-                self.record.event(kind, t=t, wall=wall, **fields)
-            log.log(logging.DEBUG if kind in RECORD_ONLY else logging.INFO, kind, extra={"fields": fields})
-            if self.on_event is not None:
-                self.on_event(kind, **fields)
+        """Write out the queued events (the writer thread does it every 50 ms). One flush at a time:
+        two would take events in turn and could hand them on out of order."""
+        with self._events_flushing:
+            while self._events:
+                kind, t, wall, fields = self._events.popleft()
+                if self.record is not None:
+                    self.record.event(kind, t=t, wall=wall, **fields)
+                log.log(logging.DEBUG if kind in RECORD_ONLY else logging.INFO, kind, extra={"fields": fields})
+                if self.on_event is not None:
+                    self.on_event(kind, **fields)
 
     def close(self) -> None:
         """Stop the event writer after writing what is queued."""

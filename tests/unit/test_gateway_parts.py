@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import math
+import sys
+import threading
 import tracemalloc
 
 import can
@@ -104,6 +106,44 @@ def test_run_record_round_trip_and_crash_tolerance(cfg, tmp_path):
     assert header["axes"] == list(AXIS_NAMES) and rows.dtype == CYCLE_DTYPE
     assert rows["cycle"].tolist() == list(range(10)) and rows["cmd"][3].tolist() == [3, 6, 0, 0, -3]
     assert [e["kind"] for e in events] == ["state"]
+
+
+def test_flushes_from_several_threads_write_every_row_once(cfg, tmp_path):
+    """The writer thread flushes on its own while a caller (a test, close()) flushes too: each row
+    reaches the file once, in order. Unserialized, 20 000 rows came out as 27 200 with 142 seams
+    where a flush wrote again rows another had written (issue 11's flaky straddle test: a seam
+    inside the motion read as a 2.4 vmax step)."""
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(5e-5)  # the loop's spin sets this: threads switch often
+    try:
+        rec = RunRecord(cfg, tmp_path)
+        n = 10_000
+
+        def produce():
+            for k in range(n):
+                rec.row()["cycle"] = k
+                rec.commit()
+                if k % 50 == 0:
+                    rec.flush()
+
+        producer = threading.Thread(target=produce)
+        producer.start()
+
+        def flush_while_producing():
+            while producer.is_alive():
+                rec.flush()
+
+        flushers = [threading.Thread(target=flush_while_producing) for _ in range(2)]
+        for t in flushers:
+            t.start()
+        producer.join()
+        for t in flushers:
+            t.join()
+        rec.close()
+    finally:
+        sys.setswitchinterval(switch)
+    _, rows, _ = read_record(rec.path)
+    assert rows["cycle"].tolist() == list(range(n))
 
 
 def _plan(cfg, n=400):
