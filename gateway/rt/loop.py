@@ -280,7 +280,8 @@ class RtLoop:
                 kind, t, wall, fields = self._events.popleft()
                 if self.record is not None:
                     self.record.event(kind, t=t, wall=wall, **fields)
-                log.log(logging.DEBUG if kind in RECORD_ONLY else logging.INFO, kind, extra={"fields": fields})
+                level = logging.DEBUG if kind in RECORD_ONLY else logging.INFO
+                log.log(level, kind, extra={"fields": fields})
                 if self.on_event is not None:
                     self.on_event(kind, **fields)
 
