@@ -60,6 +60,7 @@ from gateway.supervision import Fault, Supervisor
 from gateway.trajectory import plan_joint_move
 
 from .clock import Clock, MonotonicClock, set_realtime
+from .history import SyncHistory
 from .motion import Playback, stop_cycles
 from .stats import CycleStats
 
@@ -237,7 +238,8 @@ class RtLoop:
         self.scheduling = ""
         self.held = False
         """The previous cycle's RPDOs may have missed their SYNC: this cycle repeats its targets."""
-        self._hist = [[0] * 5 for _ in range(_HIST)]
+        self.applied = SyncHistory(_HIST, [0] * 5)
+        """The targets each SYNC latched (gateway.rt.history): what a TPDO's following error is against."""
         self._actual_hist: list[tuple] = [(-math.inf, (0,) * 5)] * _ACTUAL_HISTORY
         """(stamp of a SYNC, actual counts its TPDOs reported), a ring the loop writes once a cycle."""
         self._sync_stamps = [-math.inf] * _HIST
@@ -422,7 +424,7 @@ class RtLoop:
                     cmd[i] = links[i].actual
         # 4. RPDOs, before the SYNC ----------------------------------------------------------------
         synced = master.sync_count
-        self._hist[(synced + 1) % _HIST] = list(cmd)
+        self.applied.put(synced + 1, list(cmd))
         master.write_targets(cmd)
         written = clock.now_ns()
         written_wall = time.time()
@@ -470,7 +472,7 @@ class RtLoop:
         for i, link in enumerate(links):
             self.actual_q[i] = link.actual / self.cpu[i]
             # a TPDO samples at its SYNC: the response to the previous SYNC's target
-            applied = self._hist[(link.feedback_sync - 1) % _HIST][i]
+            applied = self.applied.get(link.feedback_sync - 1)[i]
             self.ferr[i] = (applied - link.actual) / self.cpu[i]
         # the positions read were sampled at the SYNC they answer (the previous one, or on a stepped
         # clock the one just sent)

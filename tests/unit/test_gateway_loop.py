@@ -360,11 +360,12 @@ def wide_windows() -> dict:
     }
 
 
-def stall_cell(cell, kernel_sync: KernelSyncBus | None = None, **gateway):
+def stall_cell(cell, kernel_sync: KernelSyncBus | None = None, cycle_ms: float | None = None, **gateway):
     """A cell that only the drives' step check (their default 1.5 vmax, EMCY 0x8400) and `gateway`'s
     overrides can fault: the gateway's feedback, overrun and heartbeat supervision opened wide."""
     return cell(
         kernel_sync=kernel_sync,
+        **({} if cycle_ms is None else {"cycle_ms": cycle_ms}),
         drives={"sync_loss_periods": 500, "step_tolerance": 1.5},
         gateway={"feedback_loss_cycles": 1000, "overrun_limit": 1000, "heartbeat_timeout_ms": 3000.0}
         | gateway,
@@ -492,3 +493,27 @@ def test_a_faulted_slider_stops_its_partner_at_the_planned_pitch(cell, faulted):
     diff = (rows["actual"][:, 2] - rows["actual"][:, 3]) / cpu
     planned = plan.q[0, 2] - plan.q[0, 3]
     assert np.abs(diff - planned).max() <= 0.5, np.abs(diff - planned).max()
+
+
+@pytest.mark.parametrize("cycles", [1.5, 5.0])
+def test_syncs_the_loop_wrote_nothing_for_are_measured_against_the_target_the_drives_held(cell, cycles):
+    """The loop stalled for 1.5 and 5 cycles at 0.9 vmax while the kernel keeps sending SYNC, at
+    the 8 ms cycle of UML: the drives hold the last target over the SYNCs of the stall, and the
+    following error of the TPDOs answering them is measured against that target (measured against
+    the ring's older slot, X was 3.06 mm off its 2 mm window after a 5-cycle stall inside UML)."""
+    kernel = KernelSyncBus()
+    cfg, _drives, gw = stall_cell(cell, kernel, cycle_ms=8.0, stall_limit_ms=2000.0, sync_source="loop")
+    loop = gw.loop
+    at = loop.cycle + 200  # at full speed
+    loop.clock = StallingClock(lambda: loop.cycle, at, cycles * cfg.cycle_s)
+    plan = fast_line(cfg, loop.current_q(), 0.9, 3.0)
+    loop.start_job(Job("fast", [plan], id=1))
+    wait_for(lambda: loop.state in ("IDLE", "FAULT"), loop=loop)
+    assert loop.fault is None and loop.job.state == "completed", loop.fault
+    gw.record.flush()
+    _, rows, _ = read_record(gw.record.path)
+    vmax = np.array([cfg.axes[n].vmax for n in AXIS_NAMES])
+    steps = np.abs(rows["ferr"]).max(axis=0) / (vmax * cfg.cycle_s)
+    # the drive's own lag (about a step at speed) and what it covers braking and catching up over the
+    # SYNCs of the stall; measured against a target 8 SYNCs old it was 6.4 steps after 1.5 cycles
+    assert (steps < 1.5 + 0.9 * cycles).all(), steps

@@ -25,6 +25,7 @@ from gateway.master.layout import LAYOUTS
 from gateway.messaging import MessageError
 from gateway.record import CYCLE_DTYPE, RunRecord, read_record
 from gateway.rt import motion
+from gateway.rt.history import SyncHistory
 from gateway.rt.motion import Playback, stop_cycles
 from gateway.trajectory import plan_joint_move
 
@@ -106,6 +107,21 @@ def test_run_record_round_trip_and_crash_tolerance(cfg, tmp_path):
     assert header["axes"] == list(AXIS_NAMES) and rows.dtype == CYCLE_DTYPE
     assert rows["cycle"].tolist() == list(range(10)) and rows["cmd"][3].tolist() == [3, 6, 0, 0, -3]
     assert [e["kind"] for e in events] == ["state"]
+
+
+@given(st.lists(st.integers(0, 12), max_size=40), st.integers(1, 10))
+def test_a_sync_the_loop_wrote_nothing_for_holds_the_target_before_it(gaps, size):
+    """Targets put before SYNCs with gaps between (SYNCs that went out while the loop was late):
+    every SYNC the ring still covers reads the newest target put at or before it, and a SYNC after
+    the newest put reads that one (the drives hold it)."""
+    hist = SyncHistory(size, -1)
+    put, n = {0: -1}, 0
+    for k, gap in enumerate(gaps):
+        n += gap
+        hist.put(n, k)
+        put[n] = k
+    model = [put[max(m for m in put if m <= s)] for s in range(n + 4)]
+    assert [hist.get(s) for s in range(max(0, n - size + 1), n + 4)] == model[max(0, n - size + 1) :]
 
 
 def test_flushes_from_several_threads_write_every_row_once(cfg, tmp_path):
