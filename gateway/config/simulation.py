@@ -34,4 +34,3 @@ class DrivesConfig(Section):
     )
 
 
-step_tolerance: Annotated[float, Field(ge=1.0, le=100.0, allow_inf_nan=False)] = 1.5

@@ -76,11 +76,11 @@ def _stall(pid: int, seconds: float) -> None:
 
 
 @pytest.mark.xfail(
-    reason="issue 11, open: inside UML the idle cell faults within 25 s of ready in most runs, before "
-    "the job, while the operator's client starts: a drive's heartbeat 318-482 ms late (timeout 300 ms), "
-    "or its TPDOs 488 ms late (with 5x windows too), or a following error 2 s into the job; cyclictest "
-    "at the same period and priority sees at most 9.5 ms there, also while clients start, so UML's "
-    "non-preemptible kernel alone does not explain it; cause not found; no run showed 0x8400",
+    reason="issue 11, open: at 8 ms and 0.9 vmax a target held for g cycles (a stall, or g held cycles "
+    "after a late one) puts a drive v*g*dt off it: 2.16 mm for X after 5 cycles against its 2 mm "
+    "window (the simulated motor: -1.73/+2.19 mm), so the 5-cycle stall and UML's own 40-50 ms bursts "
+    "(the loop busy 10-14 ms for 5 cycles) end in a following-error fault, the gateway's or the drive's "
+    "0x8611; no run showed 0x8400",
     strict=False,
 )
 def test_default_job_completes_at_8ms_through_stalls_of_1_5_and_5_cycles(default_cell):
