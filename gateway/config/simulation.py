@@ -32,5 +32,3 @@ class DrivesConfig(Section):
         description="A CSP target step larger than step_tolerance * vmax * cycle (+1 count) faults with "
         "0x8400 (the axis cannot get there in one cycle).",
     )
-
-
