@@ -23,11 +23,13 @@ bus has no bit time: the bus budget (gateway.busload) is reported beside, and sa
 fit five axes on 1 Mbit/s.
 
 The machine's own limit, side by side: cyclictest (Debian rt-tests) runs at the same period and
-SCHED_FIFO priority for the same time right before and right after the loop, and each cycle's
-object gets `cyclictest` ({"before", "after"}: p50/p99/max wake-up latency, us, and the wake-ups
-later than a quarter period), `p99_ratio` (the loop's p99 jitter over cyclictest's larger p99)
-and `late_budget` (twice cyclictest's late wake-ups plus 3, against the loop's late + missed).
-Without cyclictest on the PATH those fields are null.
+SCHED_FIFO priority beside the loop, over the same measured seconds, and for up to 30 s right
+before and right after it. Each cycle's object gets `cyclictest` ({"before", "beside", "after"}:
+p50/p99/max wake-up latency, us, and the wake-ups later than a quarter period), `p99_ratio` (the
+loop's p99 jitter over cyclictest's p99 beside it) and `late_budget` (twice cyclictest's late
+wake-ups beside it plus 3, against the loop's late + missed). The host's preemption bursts come
+and go within seconds (docs/benchmarks.md), so only the run beside the loop saw the same ones;
+before and after are kept for the picture. Without cyclictest on the PATH those fields are null.
 """
 
 from __future__ import annotations
@@ -113,7 +115,10 @@ def run(
     in_process: bool,
     timing: dict,
     trace: Path | None = None,
+    beside=None,
 ) -> dict:
+    """The loop's figures over `seconds` of streaming; `beside()` (if given) runs in a thread over
+    the same seconds and its result is returned as "beside"."""
     cfg = load_config(
         overrides={
             "cycle_ms": cycle_ms,
@@ -154,8 +159,14 @@ def run(
         time.sleep(0.5)
         loop.stats = CycleStats(capacity=int(seconds / cfg.cycle_s) + 1000)
         steal0 = host_steal_ms()
+        meanwhile: list = []
+        if beside is not None:
+            watcher = threading.Thread(target=lambda: meanwhile.append(beside()), name="beside")
+            watcher.start()
         time.sleep(seconds)
         summary = loop.stats.summary()
+        if beside is not None:
+            watcher.join()
         steal = host_steal_ms()
         if trace is not None:
             jitter, busy = loop.stats.history()
@@ -188,6 +199,7 @@ def run(
         "moving_at_end": moving,
         "fault": fault,
         "host_steal_ms": None if steal is None or steal0 is None else steal - steal0,
+        "beside": meanwhile[0] if meanwhile else None,
     }
 
 
@@ -218,15 +230,16 @@ def cyclictest(period_us: float, priority: int, seconds: float) -> dict | None:
     }
 
 
-def side_by_side(loop: dict, before: dict | None, after: dict | None) -> dict:
-    """The loop's figures against cyclictest's in the same run."""
-    ct = [c for c in (before, after) if c is not None]
-    if not ct:
+def side_by_side(loop: dict, before: dict | None, beside: dict | None, after: dict | None) -> dict:
+    """The loop's figures against cyclictest's over the same seconds (`beside`; before and after it
+    where cyclictest could not run beside)."""
+    ref = [beside] if beside is not None else [c for c in (before, after) if c is not None]
+    if not ref:
         return {"cyclictest": None, "p99_ratio": None, "late_budget": None}
-    p99 = max(c["p99_us"] for c in ct)
-    late = max(c["late"] for c in ct)
+    p99 = max(c["p99_us"] for c in ref)
+    late = max(c["late"] for c in ref)
     return {
-        "cyclictest": {"before": before, "after": after},
+        "cyclictest": {"before": before, "beside": beside, "after": after},
         "p99_ratio": loop["jitter_us"]["p99"] / p99 if p99 > 0 else None,
         "late_budget": {"loop_late_missed": loop["late"] + loop["missed"], "allowed": 2 * late + 3},
     }
@@ -235,9 +248,14 @@ def side_by_side(loop: dict, before: dict | None, after: dict | None) -> dict:
 def run_side_by_side(cycle_ms: float, seconds: float, priority: int, *args) -> dict:
     ct_seconds = min(seconds, 30.0)
     before = cyclictest(cycle_ms * 1000, priority, ct_seconds)
-    loop = run(cycle_ms, seconds, priority, *args)
+
+    def beside() -> dict | None:
+        return cyclictest(cycle_ms * 1000, priority, seconds)
+
+    loop = run(cycle_ms, seconds, priority, *args, beside=beside)
+    beside = loop.pop("beside")
     after = cyclictest(cycle_ms * 1000, priority, ct_seconds)
-    return {**loop, **side_by_side(loop, before, after)}
+    return {**loop, **side_by_side(loop, before, beside, after)}
 
 
 def main() -> None:
