@@ -17,7 +17,8 @@
   received: while the loop runs no receive thread competes with it, Master.take_reception), then
   the SYNC: sent here at the absolute deadline, or, with the kernel-timed SYNC, read back.
 - feedback: positions and statuswords; following error against the target applied at the SYNC each
-  TPDO answers. supervision: gateway.supervision; a fault ramps every axis to a stop along the path
+  TPDO answers (a SYNC that went out while the loop wrote nothing latched the target before it:
+  gateway.rt.history). supervision: gateway.supervision; a fault ramps every axis to a stop along the path
   together, state FAULT with the cause. The scissor's sliders B1 and B2 are coupled: when one
   drive drops out (its own quick stop), the other follows it at the planned difference.
 - snapshot: an immutable `Snapshot` of the cycle's outcome, which status readers take without a lock.
