@@ -1,11 +1,11 @@
-"""The default job at its real speeds on vcan0 (inside UML), with the loop stalled on purpose.
+"""The default job at its real speeds on vcan0 (inside UML), as deployed and with the loop stalled.
 
 `cellgate drives`, `cellgate run` and `cellgate job start --wait` as separate processes, the
 default cell at an 8 ms cycle with the kernel-timed SYNC (socketcan BCM) and the simulator's
 default step tolerance (1.5 vmax): a drive faults with EMCY 0x8400 the first time it latches two
-cycles of motion at once. While the path streams, the daemon is stopped (SIGSTOP) for 1.5 and for
-5 cycles; the kernel keeps sending SYNC meanwhile, so the RPDOs of those cycles straddle SYNCs.
-The job must complete without a fault, and the record must show the held cycles.
+cycles of motion at once. In the stalled run, while the path streams, the daemon is stopped
+(SIGSTOP) for 1.5 and for 5 cycles; the kernel keeps sending SYNC meanwhile, so the RPDOs of those
+cycles straddle SYNCs, and the record must show the held cycles. Both must complete without a fault.
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def _stall(pid: int, seconds: float) -> None:
     os.kill(pid, signal.SIGCONT)
 
 
-@pytest.mark.xfail(
+STALLED = pytest.mark.xfail(
     reason="issue 11, open: at 8 ms and 0.9 vmax a target held for g cycles (a stall, or g held cycles "
     "after a late one) puts a drive v*g*dt off it: 2.16 mm for X after 5 cycles against its 2 mm "
     "window (the simulated motor: -1.73/+2.19 mm), so the 5-cycle stall and UML's own 40-50 ms bursts "
@@ -83,15 +83,22 @@ def _stall(pid: int, seconds: float) -> None:
     "0x8611; no run showed 0x8400",
     strict=False,
 )
-def test_default_job_completes_at_8ms_through_stalls_of_1_5_and_5_cycles(default_cell):
+
+
+@pytest.mark.parametrize(
+    "stall_cycles",
+    [pytest.param((), id="as-is"), pytest.param((1.5, 5.0), id="stalled-1.5-and-5-cycles", marks=STALLED)],
+)
+def test_default_job_completes_at_8ms(default_cell, stall_cycles):
+    """As deployed; and with the daemon stopped for 1.5 and for 5 cycles on the path, 25 and 30 s
+    after the client started (every axis moving), the kernel's SYNC going on."""
     cfg_path, daemon, tmp = default_cell
     cfg = load_config(cfg_path)
 
     def stalls() -> None:
-        time.sleep(25.0)  # on the path, every axis moving
-        _stall(daemon.pid, 1.5 * cfg.cycle_s)
-        time.sleep(5.0)
-        _stall(daemon.pid, 5 * cfg.cycle_s)
+        for k, cycles in enumerate(stall_cycles):
+            time.sleep(5.0 if k else 25.0)
+            _stall(daemon.pid, cycles * cfg.cycle_s)
 
     staller = threading.Thread(target=stalls)
     staller.start()
@@ -111,7 +118,7 @@ def test_default_job_completes_at_8ms_through_stalls_of_1_5_and_5_cycles(default
     _, rows, events = read_record(latest_record(cfg.resolve(cfg.gateway.record_dir)))
     faults = [e for e in events if e.get("kind") == "state" and e.get("new") == "FAULT"]
     assert not faults, faults
-    assert rows["held"].sum() >= 1, "the stalls left no held cycle in the record"
+    assert not stall_cycles or rows["held"].sum() >= 1, "the stalls left no held cycle in the record"
     # no target step beyond what the axis can do in one SYNC period (the drives' 0x8400 check)
     cpu = np.array([cfg.axes[n].counts_per_unit for n in AXIS_NAMES])
     vmax = np.array([cfg.axes[n].vmax for n in AXIS_NAMES])
