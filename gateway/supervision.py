@@ -6,7 +6,7 @@ Causes (`Fault.kind`):
 - emcy: an emergency message from a drive (code and its CiA 301/402 meaning).
 - drive_fault: a drive's statusword shows FAULT while it should be enabled.
 - following_error: |commanded - actual| beyond the axis's following_error_window (the gateway's own
-  window, independent of the drive's 0x6065).
+  window, independent of the drive's 0x6065) for longer than gateway.following_error_time_ms.
 - feedback: no TPDO position from a drive for gateway.feedback_loss_cycles cycles (not checked
   on a stepped clock, where the loop waits for the TPDOs).
 - overrun: gateway.overrun_limit consecutive cycles whose work ran past the deadline.
@@ -49,6 +49,11 @@ class Supervisor:
         self.heartbeat_timeout_ns = int(g.heartbeat_timeout_ms * 1e6)
         self.heartbeat_timeout_ms = g.heartbeat_timeout_ms
         self.window = [cfg.axes[n].following_error_window for n in AXIS_NAMES]
+        self.following_error_time_ms = g.following_error_time_ms
+        self._beyond_cycles = int(g.following_error_time_ms // cfg.cycle_ms)
+        """Cycles beyond the window that are still no fault (a fault from the next one on)."""
+        self.beyond = [0] * len(AXIS_NAMES)
+        """Consecutive cycles each axis's following error has been beyond its window."""
         self.overrun_limit = g.overrun_limit
         self.feedback_loss_cycles = g.feedback_loss_cycles
 
@@ -88,13 +93,16 @@ class Supervisor:
                     link.axis,
                     f"{link.label} is in {link.state} (statusword 0x{link.statusword:04X})",
                 )
+        beyond = self.beyond
         for i, link in enumerate(links):
-            if enabled[i] and abs(following_error[i]) > self.window[i]:
+            beyond[i] = beyond[i] + 1 if enabled[i] and abs(following_error[i]) > self.window[i] else 0
+            if beyond[i] > self._beyond_cycles:
                 return Fault(
                     "following_error",
                     link.axis,
                     f"following error of {link.axis} {following_error[i]:+.4f} beyond its window "
-                    f"{self.window[i]:g} ({link.label})",
+                    f"{self.window[i]:g} for {beyond[i]} cycles "
+                    f"(following_error_time_ms {self.following_error_time_ms:g}; {link.label})",
                 )
         if check_feedback:
             for link in links:

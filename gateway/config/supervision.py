@@ -62,6 +62,12 @@ class GatewayConfig(Section):
     overrun_limit: Annotated[int, Field(ge=1)] = Field(
         25, description="This many consecutive overrun cycles is a fault (a loop that cannot keep its cycle)."
     )
+    following_error_time_ms: Annotated[float, Field(ge=0, le=1000)] = Field(
+        20.0,
+        description="A following error beyond the axis's window is a fault when it lasts longer than this, "
+        "ms (the gateway's 0x6066); 0 = at once. A drive's TPDO that comes a few SYNCs late reads as the "
+        "answer to the newest SYNC, a following error of those cycles' motion until the next one.",
+    )
     feedback_loss_cycles: Annotated[int, Field(ge=1)] = Field(
         50, description="This many cycles without a drive's position TPDO is a fault."
     )

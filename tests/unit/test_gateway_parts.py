@@ -7,7 +7,9 @@ import json
 import math
 import sys
 import threading
+import time
 import tracemalloc
+from types import SimpleNamespace
 
 import can
 import numpy as np
@@ -17,9 +19,11 @@ from hypothesis import strategies as st
 
 from gateway.busload import BusLoadError, bus_load, check_bus_load, frame_bits
 from gateway.canbus import LocalBus
+from gateway.cia import NMT_OPERATIONAL
 from gateway.config import AXIS_NAMES, load_config
 from gateway.daemon.service import parse_request
 from gateway.kinematics import PosePlatform
+from gateway.master import AxisLink
 from gateway.master.decode import Decoder, read_log
 from gateway.master.layout import LAYOUTS
 from gateway.messaging import MessageError
@@ -27,6 +31,7 @@ from gateway.record import CYCLE_DTYPE, RunRecord, read_record
 from gateway.rt import motion
 from gateway.rt.history import SyncHistory
 from gateway.rt.motion import Playback, stop_cycles
+from gateway.supervision import Supervisor
 from gateway.trajectory import plan_joint_move
 
 
@@ -122,6 +127,43 @@ def test_a_sync_the_loop_wrote_nothing_for_holds_the_target_before_it(gaps, size
         put[n] = k
     model = [put[max(m for m in put if m <= s)] for s in range(n + 4)]
     assert [hist.get(s) for s in range(max(0, n - size + 1), n + 4)] == model[max(0, n - size + 1) :]
+
+
+@pytest.mark.parametrize(
+    ("cycle_ms", "time_ms", "cycles_allowed"), [(8.0, 20.0, 2), (2.0, 20.0, 10), (8.0, 0.0, 0)]
+)
+def test_a_following_error_beyond_its_window_is_a_fault_once_it_lasts_the_time_out(
+    cycle_ms, time_ms, cycles_allowed
+):
+    """gateway.following_error_time_ms, the gateway's 0x6066: beyond the window for up to the time-out
+    (a drive's TPDOs a few SYNCs late inside UML read as 3 cycles of motion: X 2.07 mm against 2 mm
+    for one cycle) is no fault; a cycle longer is, naming the axis; back inside, the count restarts."""
+    cfg = load_config(overrides={"cycle_ms": cycle_ms, "gateway": {"following_error_time_ms": time_ms}})
+    sup = Supervisor(cfg)
+    links = [
+        AxisLink(
+            n, SimpleNamespace(id=k + 1), heartbeat_ns=time.monotonic_ns() + 10**12, nmt_state=NMT_OPERATIONAL
+        )
+        for k, n in enumerate(AXIS_NAMES)
+    ]
+    on = [True] * 5
+    beyond = [0.0, 0.0, 1.5, 0.0, 0.0]  # B1 (window 1 mm) 1.5 mm behind
+    inside = [0.0] * 5
+
+    def check(ferr):
+        return sup.check(links, on, ferr, 0, 0, False)
+
+    for _ in range(2):  # twice: a spell inside the window in between starts the count again
+        assert [check(beyond) for _ in range(cycles_allowed)] == [None] * cycles_allowed
+        assert check(inside) is None
+    for _ in range(cycles_allowed):
+        check(beyond)
+    fault = check(beyond)
+    assert fault is not None and fault.kind == "following_error" and fault.axis == "B1", fault
+    assert f"for {cycles_allowed + 1} cycles" in fault.message
+    assert check(beyond) is not None
+    on[2] = False  # a disabled axis is not supervised: its count restarts
+    assert check(beyond) is None and sup.beyond[2] == 0
 
 
 def test_flushes_from_several_threads_write_every_row_once(cfg, tmp_path):
