@@ -76,7 +76,7 @@ def _stall(pid: int, seconds: float) -> None:
 
 
 AS_IS = pytest.mark.xfail(
-    reason="issue 11, open: inside UML 8 of 12 first attempts passed; the others: a drive process falling "
+    reason="issue 11, open: inside UML 9 of 12 attempts passed; the others: a drive process falling "
     "behind the SYNCs (its TPDOs one more SYNC late every other cycle, X 2.5 mm off after 3 cycles), or "
     "UML's 40 ms bursts holding the targets (then the swing of the stalled run below)",
     strict=False,
