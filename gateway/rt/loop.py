@@ -241,10 +241,12 @@ class RtLoop:
         """The previous cycle's RPDOs may have missed their SYNC: this cycle repeats its targets."""
         self.applied = SyncHistory(_HIST, [0] * 5)
         """The targets each SYNC latched (gateway.rt.history): what a TPDO's following error is against."""
-        self._actual_hist: list[tuple] = [(-math.inf, (0,) * 5)] * _ACTUAL_HISTORY
+        self.actual_history: list[tuple] = [(-math.inf, (0,) * 5)] * _ACTUAL_HISTORY
         """(stamp of a SYNC, actual counts its TPDOs reported), a ring the loop writes once a cycle."""
         self._sync_stamps = [-math.inf] * _HIST
         """stamp() of the SYNCs just sent, by SYNC number: when the TPDOs answering them sampled."""
+        self._stamped = 0
+        """The newest SYNC number in _sync_stamps."""
         self.actual_stamp = -math.inf
         self._commands: deque[_Command] = deque()
         self._thread_id: int | None = None
@@ -465,7 +467,12 @@ class RtLoop:
             if self._last_sync_ns is not None and sent - self._last_sync_ns - self.period_ns > self.stall_ns:
                 stall = sent - self._last_sync_ns - self.period_ns
             self._last_sync_ns = sent
-        self._sync_stamps[master.sync_count % _HIST] = sync_stamp
+        count = master.sync_count
+        # SYNCs read back in a backlog (the kernel's, while the loop was late) were sent a period apart
+        for n in range(max(self._stamped + 1, count - _HIST + 1), count):
+            self._sync_stamps[n % _HIST] = sync_stamp - (count - n) * self.cycle_s
+        self._sync_stamps[count % _HIST] = sync_stamp
+        self._stamped = count
         # 7. feedback --------------------------------------------------------------------------
         if clock.stepped:
             clock.synced()  # what answers the SYNC in simulated time runs now (SteppedClock.on_sync)
@@ -479,7 +486,7 @@ class RtLoop:
         # clock the one just sent)
         self.actual_stamp = self._sync_stamps[links[0].feedback_sync % _HIST]
         actual = tuple(link.actual for link in links)
-        self._actual_hist[self.cycle % _ACTUAL_HISTORY] = (self.actual_stamp, actual)
+        self.actual_history[self.cycle % _ACTUAL_HISTORY] = (self.actual_stamp, actual)
         # 8. supervision ---------------------------------------------------------------------------
         stats = self.stats
         if stall is not None:
@@ -870,7 +877,7 @@ class RtLoop:
         """Actual axis values at `stamp` (the clock's stamp(): epoch or simulated seconds),
         interpolated between the SYNCs around it; None if it is not in the last ~1000 cycles."""
         n = self.cycle
-        ring = self._actual_hist
+        ring = self.actual_history
         later = None
         for k in range(n - 1, max(n - _ACTUAL_HISTORY, 0) - 1, -1):
             t, counts = ring[k % _ACTUAL_HISTORY]

@@ -517,3 +517,8 @@ def test_syncs_the_loop_wrote_nothing_for_are_measured_against_the_target_the_dr
     # the drive's own lag (about a step at speed) and what it covers braking and catching up over the
     # SYNCs of the stall; measured against a target 8 SYNCs old it was 6.4 steps after 1.5 cycles
     assert (steps < 1.5 + 0.9 * cycles).all(), steps
+    # the stamps of the positions (what a camera frame is matched to) never go back in time: a SYNC
+    # read back in the stall's backlog is stamped a period before the next, not with an older slot
+    n = loop.cycle
+    stamps = [loop.actual_history[k % len(loop.actual_history)][0] for k in range(n - 400, n)]
+    assert (np.diff(stamps) >= 0).all(), np.diff(stamps).min()
