@@ -249,10 +249,12 @@ def run_side_by_side(cycle_ms: float, seconds: float, priority: int, *args) -> d
     ct_seconds = min(seconds, 30.0)
     before = cyclictest(cycle_ms * 1000, priority, ct_seconds)
 
-    def beside() -> dict | None:
+    def watch() -> dict | None:
         return cyclictest(cycle_ms * 1000, priority, seconds)
 
-    loop = run(cycle_ms, seconds, priority, *args, beside=beside)
+    loop = run(cycle_ms, seconds, priority, *args, beside=watch)
+    if "error" in loop:  # the drives did not enable: nothing was measured
+        return loop
     beside = loop.pop("beside")
     after = cyclictest(cycle_ms * 1000, priority, ct_seconds)
     return {**loop, **side_by_side(loop, before, beside, after)}
