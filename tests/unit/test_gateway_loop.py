@@ -360,6 +360,15 @@ def wide_windows() -> dict:
     }
 
 
+def stalled_fast_line(cfg, loop, after_cycles: int, stall_s: float) -> LinePlan:
+    """Start a job of every axis at 0.9 vmax for 3 s, with the loop thread stalled for `stall_s`
+    once, `after_cycles` cycles into it (StallingClock); returns the plan."""
+    loop.clock = StallingClock(lambda: loop.cycle, loop.cycle + after_cycles, stall_s)
+    plan = fast_line(cfg, loop.current_q(), 0.9, 3.0)
+    loop.start_job(Job("fast", [plan], id=1))
+    return plan
+
+
 def stall_cell(cell, kernel_sync: KernelSyncBus | None = None, cycle_ms: float | None = None, **gateway):
     """A cell that only the drives' step check (their default 1.5 vmax, EMCY 0x8400) and `gateway`'s
     overrides can fault: the gateway's feedback, overrun and heartbeat supervision opened wide."""
@@ -377,10 +386,7 @@ def stall_cell(cell, kernel_sync: KernelSyncBus | None = None, cycle_ms: float |
 def test_a_stalled_loop_at_09_vmax_never_faults_a_drive(cell, cycles):
     cfg, _drives, gw = stall_cell(cell, stall_limit_ms=2000.0)
     loop = gw.loop
-    at = loop.cycle + 750  # at full speed
-    loop.clock = StallingClock(lambda: loop.cycle, at, cycles * cfg.cycle_s)
-    plan = fast_line(cfg, loop.current_q(), 0.9, 3.0)
-    loop.start_job(Job("fast", [plan], id=1))
+    stalled_fast_line(cfg, loop, 750, cycles * cfg.cycle_s)  # at full speed
     wait_for(lambda: loop.state in ("IDLE", "FAULT"), loop=loop)
     assert loop.fault is None and loop.job.state == "completed"
     assert all(link.state == "OPERATION ENABLED" for link in gw.master.links)
@@ -459,9 +465,7 @@ def test_a_stall_beyond_the_stall_limit_stops_every_axis_along_the_path(cell):
     recorded index; reset and resume complete it."""
     cfg, _drives, gw = stall_cell(cell)
     loop = gw.loop
-    loop.clock = StallingClock(lambda: loop.cycle, loop.cycle + 750, 0.4)
-    plan = fast_line(cfg, loop.current_q(), 0.9, 3.0)
-    loop.start_job(Job("fast", [plan], id=1))
+    plan = stalled_fast_line(cfg, loop, 750, 0.4)
     wait_for(lambda: loop.state == "FAULT", loop=loop)
     assert loop.fault.kind == "stall" and "stall_limit_ms 250" in loop.fault.message, loop.fault
     wait_for(lambda: loop.job.paused_at is not None, loop=loop)
@@ -504,10 +508,7 @@ def test_syncs_the_loop_wrote_nothing_for_are_measured_against_the_target_the_dr
     kernel = KernelSyncBus()
     cfg, _drives, gw = stall_cell(cell, kernel, cycle_ms=8.0, stall_limit_ms=2000.0, sync_source="loop")
     loop = gw.loop
-    at = loop.cycle + 200  # at full speed
-    loop.clock = StallingClock(lambda: loop.cycle, at, cycles * cfg.cycle_s)
-    plan = fast_line(cfg, loop.current_q(), 0.9, 3.0)
-    loop.start_job(Job("fast", [plan], id=1))
+    stalled_fast_line(cfg, loop, 200, cycles * cfg.cycle_s)  # at full speed
     wait_for(lambda: loop.state in ("IDLE", "FAULT"), loop=loop)
     assert loop.fault is None and loop.job.state == "completed", loop.fault
     gw.record.flush()
