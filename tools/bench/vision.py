@@ -50,10 +50,12 @@ def hard_pose(cam_distance: float, d: float, rng) -> list[float]:
     return [cam_distance - d, off * np.cos(a), off * np.sin(a), roll, tilt * np.cos(b), tilt * np.sin(b)]
 
 
-def hard_effects(cfg, rng) -> Effects:
+def hard_effects(cfg, rng, supersample: int = Effects.supersample) -> Effects:
     """10 % light gradient, clutter around the plate, up to a quarter of the rings occluded, defocus
-    (blur up to 1.5 x the configured one), the configured noise."""
+    (blur up to 1.5 x the configured one), the configured noise; edge pixels anti-aliased with
+    supersample x supersample rays (a coarser renderer than the camera's area integration)."""
     return Effects(
+        supersample=supersample,
         noise=cfg.camera.noise_grey,
         blur=cfg.camera.blur_px * float(rng.uniform(1.0, 1.5)),
         gradient=0.1,
@@ -94,11 +96,20 @@ def main() -> None:
     ap.add_argument("--images", type=int, default=3, help="hard images per range (3)")
     ap.add_argument("--ranges", type=float, nargs="+", default=RANGES, help="camera-target distances, mm")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument(
+        "--supersample",
+        type=int,
+        default=Effects.supersample,
+        help=f"rays per pixel side on edge pixels ({Effects.supersample}); 4 renders edges as coarsely as "
+        "a simple supersampling renderer, whose aliasing the estimator sees as model error",
+    )
     ap.add_argument("--basin", action="store_true", help="also measure the low-rank basin at 2 m (slow)")
     ap.add_argument("--table", action="store_true", help="print the range table before the JSON object")
     args = ap.parse_args()
     if args.images < 1:
         ap.error(f"--images must be >= 1, got {args.images}")
+    if not 1 <= args.supersample <= 64:
+        ap.error(f"--supersample must be 1..64, got {args.supersample}")
     cfg = load_config(args.config)
     meter = PoseMeter.from_config(cfg)
     cam = meter.camera
@@ -110,7 +121,7 @@ def main() -> None:
         full, tracked, invalid = [], [], 0
         for _ in range(args.images):
             pose = hard_pose(cam.distance_mm, d, rng)
-            fx = hard_effects(cfg, rng)
+            fx = hard_effects(cfg, rng, args.supersample)
             t0, c0 = time.perf_counter(), time.process_time()
             r = meter.measure(render_frame(cfg, pose, rng, fx))
             t_full.append((1e3 * (time.perf_counter() - t0), 1e3 * (time.process_time() - c0)))
@@ -151,6 +162,7 @@ def main() -> None:
             "pose": "lateral offset <= 20 mm, tilt <= 3 deg, roll <= 10 deg",
             "effects": f"noise {cfg.camera.noise_grey} grey, blur {cfg.camera.blur_px:g}-"
             f"{1.5 * cfg.camera.blur_px:g} px, gradient 10 %, clutter 12, occlusion <= 25 % of the plate",
+            "supersample": args.supersample,
         },
         "ranges": table,
         "met": {
