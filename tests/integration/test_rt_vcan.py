@@ -76,9 +76,10 @@ def _stall(pid: int, seconds: float) -> None:
 
 
 AS_IS = pytest.mark.xfail(
-    reason="issue 11, open: inside UML 9 of 12 attempts passed; the others: a drive process falling "
-    "behind the SYNCs (its TPDOs one more SYNC late every other cycle, X 2.5 mm off after 3 cycles), or "
-    "UML's 40 ms bursts holding the targets (then the swing of the stalled run below)",
+    reason="issue 11, open: inside UML 10 of 18 attempts passed; the others: a drive's feedback lost at "
+    "rest as the client process starts, a drive process falling behind the SYNCs (its TPDOs one more SYNC "
+    "late every other cycle, X 2.5 mm off after 3 cycles), or UML's 40 ms bursts holding the targets "
+    "(then the swing of the stalled run below)",
     strict=False,
 )
 STALLED = pytest.mark.xfail(
