@@ -6,6 +6,14 @@ dictionary (synchronous ones at the next SYNC), TPDOs are sent on SYNC per their
 PDOs and SDO are gated by the NMT state, the PDO configuration is re-read whenever the master
 rewrites it over SDO, NMT resets reboot the node, and the CiA 402 state machine and motor model
 run on the SYNC clock. The drive works in encoder counts; `AxisConfig` supplies the scaling.
+
+Set-point extrapolation (0x2001), as drives with a cyclic mode offer it in some form: with the
+set-point counter 0x2001:1 mapped in a synchronous RPDO and the SYNC carrying its counter, each
+CSP target names the SYNC it is for. At every SYNC the demand is the newest set-point, extrapolated
+over its age in SYNCs (0 when it came in time) at the velocity between the last two set-points; a
+set-point older than 0x2001:2 SYNCs is held. A late master thus costs the axis neither a stop nor
+a double step, and a set-point that came after its SYNC still counts; the gateway keeps its plan on
+the SYNCs (gateway.rt.loop).
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ from gateway.cia import (
     SW_OMS13,
     SW_REMOTE,
     SW_TARGET_REACHED,
+    SYNC_COUNTER_OVERFLOW,
 )
 from gateway.config import AxisConfig
 from gateway.config.simulation import DrivesConfig
@@ -121,6 +130,8 @@ class SimDrive:
         self.sync_count = 0
         self.tpdo_sent = 0
         self.stale_syncs = 0
+        self.bridged_syncs = 0
+        self._counted = False  # a synchronous RPDO maps the set-point counter 0x2001:1
         self.on_fault: Callable[[SimDrive, int], None] | None = None
 
     # ----- process state -------------------------------------------------------------------------
@@ -145,6 +156,14 @@ class SimDrive:
         self.master_seen = 0.0
         self.tpdo_delay_s = 0.0
         self.tpdo_drop = 0
+        self.setpoint_counter = 0  # 0x2001:1 of the newest RPDO
+        self.sync_counter: int | None = None  # the SYNC's CiA 301 counter, None if it carries none
+        self._reset_extrapolation()
+
+    def _reset_extrapolation(self) -> None:
+        self.setpoint: tuple[int, int] | None = None  # (counter, target) of the newest set-point
+        self.setpoint_velocity = 0.0  # counts per SYNC, between the last two set-points
+        self.setpoint_age = 0  # SYNCs since the newest set-point's own, at the last SYNC
 
     @property
     def state(self) -> State:
@@ -194,6 +213,7 @@ class SimDrive:
                 "tpdo_drop": self.tpdo_drop,
                 "syncs": self.sync_count,
                 "stale_syncs": self.stale_syncs,
+                "bridged_syncs": self.bridged_syncs,
             }
 
     # ----- bus attachment and NMT ----------------------------------------------------------------
@@ -358,6 +378,8 @@ class SimDrive:
             self.errors.clear()
         elif index == 0x2000:
             self._inject(subindex, value)
+        elif index == 0x2001 and subindex == 1:
+            self.setpoint_counter = value
         elif 0x1400 <= index < 0x1C00:  # PDO communication and mapping records
             if index & 0x200 and subindex == 0:
                 self._check_mapping(index, value)
@@ -416,6 +438,7 @@ class SimDrive:
             if tpdo.enabled:  # a TPDO never receives on its own COB-ID
                 net.unsubscribe(tpdo.cob_id, tpdo.on_message)
         self._sync_rpdos = [p for p in self.node.rpdo.values() if p.enabled and p.trans_type <= 240]
+        self._counted = any((v.index, v.subindex) == (0x2001, 1) for p in self._sync_rpdos for v in p.map)
         self._tpdos = [
             TpdoPlan(p, p.trans_type) for p in self.node.tpdo.values() if p.enabled and p.trans_type <= 240
         ]
@@ -454,11 +477,14 @@ class SimDrive:
             self.sync_count += 1
             self.stale_syncs += stale
             self.last_sync = now
+            self.sync_counter = data[0] if data else None
             if self._pending:
                 for pdo in self._sync_rpdos:
                     if pdo.cob_id in self._pending:
                         self._apply(pdo)
                 self._pending.clear()
+                if self._counted:
+                    self._take_setpoint()
             if self.node.nmt.state == "OPERATIONAL" and not self.silenced:
                 self._send_tpdos(send=not stale)
             # CSP interpolation runs on the SYNC clock: every SYNC is one communication cycle period.
@@ -600,9 +626,30 @@ class SimDrive:
         else:
             self.target_reached = abs(self.target - motor.counts) <= max(1, self._p[(0x6065, 0)] // 100)
 
+    def _take_setpoint(self) -> None:
+        """The RPDO applied at this SYNC: the newest set-point, and the velocity since the one before."""
+        new = (self.setpoint_counter, self.target)
+        old = self.setpoint
+        if old is not None and old[0] != new[0]:
+            self.setpoint_velocity = (new[1] - old[1]) / ((new[0] - old[0]) % SYNC_COUNTER_OVERFLOW)
+        self.setpoint = new
+
     def _latch_csp_target(self, dt: float) -> None:
         target = self.target
+        limit = self._p[(0x2001, 2)]
+        if limit and self._counted and self.sync_counter is not None:
+            if self.setpoint is None:
+                return  # no set-point since enabling: hold
+            counter, target = self.setpoint
+            self.setpoint_age = age = (self.sync_counter - counter) % SYNC_COUNTER_OVERFLOW
+            if age:
+                self.bridged_syncs += 1
+                if age > limit:
+                    return  # too old to go on from: hold
+                target = target + age * self.setpoint_velocity
         low, high = self._p[(0x607D, 1)], self._p[(0x607D, 2)]
+        if self.setpoint_age:
+            target = min(max(target, low), high)  # extrapolated: stop at the limits, not fault
         if not low <= target <= high:
             self._fault(ERR_SOFT_LIMIT)  # refused: the demand stays where it was
             return
@@ -638,6 +685,7 @@ class SimDrive:
         self.profile.reset(self.demand)
         self.enabled_at = time.monotonic()
         self.fe_time = 0.0
+        self._reset_extrapolation()
 
     def _pp_setpoint(self, cw: int) -> None:
         """Profile position: bit 4 new set-point (rising edge), bit 6 relative; ack on bit 12."""

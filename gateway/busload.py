@@ -2,7 +2,7 @@
 
 A classic CAN frame with an 11-bit identifier and n data bytes takes 47 + 8n bits before bit
 stuffing and up to 47 + 8n + floor((34 + 8n - 1) / 4) bits with worst-case stuffing (docs/rt-loop.md).
-One cycle carries one SYNC (0 bytes) and, per axis, the PDOs due in that cycle. The gateway refuses
+One cycle carries one SYNC (0 bytes; 1 with its counter, gateway.master.layout) and, per axis, the PDOs due in that cycle. The gateway refuses
 a configuration whose worst-case share of the cycle exceeds `gateway.max_bus_load`.
 """
 
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 from gateway.config import AXIS_NAMES, CellConfig
 from gateway.errors import CellgateError
-from gateway.master.layout import LAYOUTS, PdoLayout
+from gateway.master.layout import LAYOUTS, PdoLayout, layout_of
 
 
 class BusLoadError(CellgateError, ValueError):
@@ -100,7 +100,7 @@ def bus_load(layout: PdoLayout, axes: int, cycle_ms: float, bitrate: int) -> Bus
     PDOs sent only on change (every = 0) are not cyclic traffic; they are left out, and a change
     costs one extra frame in that cycle (the reason the lean layout keeps the margin).
     """
-    frames: list[tuple[str, int, int]] = [("SYNC", 0, 1)]
+    frames: list[tuple[str, int, int]] = [("SYNC", layout.sync_bytes, 1)]
     for kind, specs in (("RPDO", layout.rpdos), ("TPDO", layout.tpdos)):
         for spec in specs:
             if spec.every:
@@ -110,11 +110,12 @@ def bus_load(layout: PdoLayout, axes: int, cycle_ms: float, bitrate: int) -> Bus
 
 def check_bus_load(cfg: CellConfig, layout: PdoLayout | None = None) -> BusLoad:
     """The configured cycle's bus load; BusLoadError (with the arithmetic) if above gateway.max_bus_load."""
-    layout = layout or LAYOUTS[cfg.gateway.pdo_layout]
+    layout = layout or layout_of(cfg)
     load = bus_load(layout, len(AXIS_NAMES), cfg.cycle_ms, cfg.can.bitrate)
     limit = cfg.gateway.max_bus_load
     if load.worst_share > limit:
-        lean = bus_load(LAYOUTS["lean"], len(AXIS_NAMES), cfg.cycle_ms, cfg.can.bitrate)
+        lean = LAYOUTS["lean"].with_setpoint_counter() if layout.counted else LAYOUTS["lean"]
+        lean = bus_load(lean, len(AXIS_NAMES), cfg.cycle_ms, cfg.can.bitrate)
         hint = (
             f"; the lean PDO layout (gateway.pdo_layout: lean) needs {lean.min_cycle_ms(limit):.3f} ms"
             if layout.name != "lean"

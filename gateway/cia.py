@@ -40,3 +40,6 @@ SW_OMS13 = 1 << 13  # CSP/PP: following error
 # Controlword (0x6040) bits beyond the device-control command in bits 0-3.
 CW_FAULT_RESET = 1 << 7
 CW_HALT = 1 << 8
+
+SYNC_COUNTER_OVERFLOW = 240
+"""The SYNC counter runs 1..240 (CiA 301 0x1019, its largest value); set-points name it (0x2001:1)."""

@@ -76,3 +76,8 @@ class CellConfig(Section):
     @property
     def cycle_s(self) -> float:
         return self.cycle_ms / 1000.0
+
+    @property
+    def extrapolation_cycles(self) -> int:
+        """SYNCs a drive bridges on its last set-point velocity (gateway.setpoint_extrapolation_ms)."""
+        return min(255, int(self.gateway.setpoint_extrapolation_ms / self.cycle_ms + 1e-9))

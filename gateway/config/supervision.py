@@ -45,6 +45,14 @@ class GatewayConfig(Section):
         'broadcast manager sends SYNC every cycle, the loop follows it) or "loop" (the loop sends SYNC '
         "at its absolute deadlines).",
     )
+    setpoint_extrapolation_ms: Annotated[float, Field(ge=0, le=1000)] = Field(
+        50.0,
+        description="A drive that gets no set-point for a SYNC (the loop, the process or the machine late) "
+        "goes on at its last set-point velocity for up to this long, then holds; the plan keeps to the "
+        "SYNCs, so the axis never stops and restarts. Needs the SYNC counter and the set-point counter "
+        "0x2001:1 in the RPDO (both added while this is on); 0 = the drives hold the last set-point and "
+        "the plan waits for them (gateway.rt.loop), ms.",
+    )
     rt_priority: Annotated[int, Field(ge=0, le=99)] = Field(
         0, description="SCHED_FIFO priority of the loop thread (1..99), 0 = normal scheduling."
     )

@@ -96,7 +96,7 @@ class Decoder:
     def __init__(self, cfg, layout: str = "config"):
         import canopen
 
-        from .layout import LAYOUTS
+        from .layout import layout_of
 
         self.od = canopen.import_od(str(cfg.resolve(cfg.drives.eds)))
         self.axes = {cfg.axes[n].node_id: n for n in cfg.axes}
@@ -105,7 +105,7 @@ class Decoder:
             for number in range(1, 5):
                 self.pdo_maps[(kind, number)] = self._eds_map(base + number - 1)
         if layout == "config":
-            spec = LAYOUTS[cfg.gateway.pdo_layout]
+            spec = layout_of(cfg)
             for kind, specs in (("RPDO", spec.rpdos), ("TPDO", spec.tpdos)):
                 for number in range(1, 5):
                     self.pdo_maps[(kind, number)] = []

@@ -10,14 +10,21 @@ the controlword changes; the drive applies it on the next SYNC), TPDO1 = positio
 drive when it changes; faults also arrive at once by EMCY). It needs a drive that supports
 event-driven TPDOs. Five axes then need 1005 bits worst case per cycle instead of 1205, so at 80%
 the cycle can drop from 1.51 ms to 1.26 ms; 1 ms for five axes needs CAN FD or two buses.
+
+With set-point extrapolation on (`gateway.setpoint_extrapolation_ms`, the default) `layout_of`
+adds one byte to the RPDO that carries the target, the set-point counter 0x2001:1 (the SYNC counter
+the set-point is meant for), and the SYNC carries its CiA 301 counter (1..gateway.cia.SYNC_COUNTER_OVERFLOW):
+a drive latches a set-point only at its own SYNC and bridges a SYNC it got none for
+(gateway.rt.loop). The standard layout's RPDO1 is then 7 bytes.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 CONTROLWORD = (0x6040, 0, 16)
 TARGET_POSITION = (0x607A, 0, 32)
+SETPOINT_COUNTER = (0x2001, 1, 8)
 STATUSWORD = (0x6041, 0, 16)
 POSITION_ACTUAL = (0x6064, 0, 32)
 
@@ -46,6 +53,20 @@ class PdoLayout:
     name: str
     rpdos: tuple[PdoSpec, ...]
     tpdos: tuple[PdoSpec, ...]
+    counted: bool = False
+    """The SYNC carries its counter and the target's RPDO the set-point counter."""
+
+    @property
+    def sync_bytes(self) -> int:
+        return 1 if self.counted else 0
+
+    def with_setpoint_counter(self) -> PdoLayout:
+        """This layout with the set-point counter mapped after the target position."""
+        rpdos = tuple(
+            replace(spec, objects=(*spec.objects, SETPOINT_COUNTER)) if TARGET_POSITION in spec.objects else spec
+            for spec in self.rpdos
+        )
+        return replace(self, rpdos=rpdos, counted=True)
 
 
 STANDARD = PdoLayout(
@@ -67,3 +88,9 @@ LEAN = PdoLayout(
 )
 
 LAYOUTS: dict[str, PdoLayout] = {layout.name: layout for layout in (STANDARD, LEAN)}
+
+
+def layout_of(cfg) -> PdoLayout:
+    """The configured layout (gateway.pdo_layout), counted while drives extrapolate set-points."""
+    layout = LAYOUTS[cfg.gateway.pdo_layout]
+    return layout.with_setpoint_counter() if cfg.extrapolation_cycles else layout

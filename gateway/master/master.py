@@ -13,7 +13,8 @@ Lifecycle (like a ros2_control hardware interface):
   timeout. It runs in a command thread while the real-time loop streams SYNC and RPDOs: the
   controlword goes out in the cyclic RPDO, the statusword comes back in the cyclic TPDO.
 - Per cycle, in the loop's thread: `write_targets(counts)`, `read()` shortly before the SYNC, then
-  `sync()`. While the loop runs it owns reception (`take_reception()`): canopen's notifier thread is
+  `sync()`. With a counted layout (gateway.master.layout) each SYNC carries its counter and each
+  target RPDO the counter of the SYNC after the newest one the master has seen. While the loop runs it owns reception (`take_reception()`): canopen's notifier thread is
   stopped and `read()` dispatches every queued frame (TPDO feedback into `AxisLink`, heartbeats,
   EMCY, SDO replies for a command thread) through canopen's own listener. No receive thread then
   competes with the loop for the GIL, and every TPDO is dispatched before the next SYNC is counted,
@@ -42,11 +43,12 @@ from gateway.cia import (
     NMT_RESET_COMMUNICATION,
     NMT_START,
     NMT_STATES,
+    SYNC_COUNTER_OVERFLOW,
 )
 from gateway.config import AXIS_NAMES, CellConfig
 from gateway.errors import CellgateError
 
-from .layout import CONTROLWORD, LAYOUTS, PdoLayout
+from .layout import CONTROLWORD, PdoLayout, layout_of
 
 log = logging.getLogger(__name__)
 
@@ -104,6 +106,8 @@ class AxisLink:
     target_pdo: object = None
     target_msg: can.Message | None = None
     target_offset: int = 0
+    counter_offset: int | None = None
+    """Byte offset of the set-point counter 0x2001:1 in the target's RPDO (a counted layout)."""
     control_pdo: object = None
     control_sent: bytes = b""
     active: bool = True
@@ -127,7 +131,7 @@ class Master:
 
     def __init__(self, cfg: CellConfig, bus: can.BusABC | None = None, layout: PdoLayout | None = None):
         self.cfg = cfg
-        self.layout = layout or LAYOUTS[cfg.gateway.pdo_layout]
+        self.layout = layout or layout_of(cfg)
         self._own_bus = bus is None
         self._bus = bus
         self.network = canopen.Network()
@@ -135,7 +139,14 @@ class Master:
         self.network.NOTIFIER_CYCLE = 0.1  # its thread stops within this when the loop takes reception
         self.sync_count = 0
         self._heartbeat_task = None
-        self._sync_msg = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
+        # the SYNCs, prebuilt: one per counter value (1..overflow) in a counted layout, else one empty
+        counters = range(1, SYNC_COUNTER_OVERFLOW + 1) if self.layout.counted else (None,)
+        self._sync_msgs = [
+            can.Message(arbitration_id=0x80, data=b"" if c is None else bytes([c]), is_extended_id=False)
+            for c in counters
+        ]
+        self.sync_counter = 0
+        """The newest SYNC's counter (0: none yet, or a SYNC without a counter)."""
         self._sync_task = None
         self.kernel_sync = False
         self.last_sync_ns = 0
@@ -276,12 +287,15 @@ class Master:
         mapped offset. One bus.send per frame under the network's send lock, nothing allocated.
         """
         bus, lock = self._bus, self.network.send_lock
+        counter = self.next_counter
         for link, value in zip(self.links, counts):
             if not link.active:
                 continue
             msg = link.target_msg
             msg.data[:] = link.target_pdo.data
             _INT32.pack_into(msg.data, link.target_offset, value)
+            if link.counter_offset is not None:
+                msg.data[link.counter_offset] = counter
             with lock:
                 bus.send(msg)
             if link.control_pdo is not None:
@@ -294,7 +308,8 @@ class Master:
         """Kernel-timed SYNC: socketcan's broadcast manager sends it every period (python-can
         send_periodic); the loop follows the SYNCs it receives back (CAN loopback)."""
         self.network.subscribe(0x80, self._on_sync)
-        self._sync_task = self._bus.send_periodic(self._sync_msg, period_s)
+        msgs = self._sync_msgs  # the broadcast manager sends a sequence in turn: the counter
+        self._sync_task = self._bus.send_periodic(msgs if len(msgs) > 1 else msgs[0], period_s)
         self.kernel_sync = True
 
     def stop_kernel_sync(self) -> None:
@@ -307,16 +322,28 @@ class Master:
         self.last_sync_ns = time.monotonic_ns()
         self.last_sync_stamp = timestamp
         self.sync_count += 1
+        self.sync_counter = data[0] if data else 0
 
     def wait_sync(self, after: int, timeout_s: float) -> bool:
         """Read the bus until a SYNC after number `after` has been seen (kernel-timed SYNC only)."""
         return self.read(lambda: self.sync_count > after, timeout_s)
 
+    @property
+    def next_counter(self) -> int:
+        """The counter of the SYNC after the newest one seen: what a set-point written now is for."""
+        return self.sync_counter % SYNC_COUNTER_OVERFLOW + 1
+
     def sync(self) -> None:
         """Produce one SYNC (a prebuilt frame)."""
         self.sync_count += 1
+        msgs = self._sync_msgs
+        if len(msgs) > 1:
+            self.sync_counter = self.next_counter
+            msg = msgs[self.sync_counter - 1]
+        else:
+            msg = msgs[0]
         with self.network.send_lock:
-            self._bus.send(self._sync_msg)
+            self._bus.send(msg)
 
     def wait_feedback(self, timeout_s: float) -> bool:
         """Read the bus until every node that answered the previous SYNC has answered the last one.
@@ -432,6 +459,8 @@ class Master:
         sdo[0x6065].raw = round(axis_cfg.following_error_window * cpu)
         sdo[0x607D][1].raw = round(axis_cfg.min * cpu)
         sdo[0x607D][2].raw = round(axis_cfg.max * cpu)
+        if self.layout.counted:  # how many SYNCs the drive bridges without a set-point
+            sdo[0x2001][2].raw = self.cfg.extrapolation_cycles
         old_cw = node.rpdo_pointers[0x6040].raw if 0x6040 in node.rpdo_pointers else 0
         node.pdo.read()
         for maps, specs in ((node.rpdo.map, self.layout.rpdos), (node.tpdo.map, self.layout.tpdos)):
@@ -460,6 +489,8 @@ class Master:
         link.target_var = node.rpdo_pointers[0x607A]
         link.target_pdo = link.target_var.pdo_parent
         link.target_offset = link.target_var.offset // 8
+        counter = node.rpdo_pointers.get(0x2001)
+        link.counter_offset = counter.offset // 8 if counter is not None and counter.pdo_parent is link.target_pdo else None
         link.target_msg = can.Message(
             arbitration_id=link.target_pdo.cob_id, data=bytearray(link.target_pdo.data), is_extended_id=False
         )

@@ -17,8 +17,10 @@ Cycle row fields (axis arrays in the order X, Y, B1, B2, C):
   sample, -1 without a job), pose (planned target pose in A: x, y, z mm, pitch, yaw deg),
   correction (active correction: dx, dy, dz mm, rx, ry, rz rotation vector deg), cmd (commanded
   counts), actual (actual counts from the TPDOs), ferr (following error, axis units),
-  jitter_us (SYNC deviation from its ideal time), busy_us (the cycle's work time), held (1: the
-  plan did not advance this cycle because the previous cycle's RPDOs may have missed their SYNC).
+  jitter_us (SYNC deviation from its ideal time), busy_us (the cycle's work time), held (1: a SYNC
+  before this cycle's got no set-point: the drives bridged it on their last set-point velocity, or,
+  without set-point extrapolation, the plan did not advance), sync (the SYNC number the cycle's
+  targets were written for; the SYNCs it skips are the ones bridged).
 
 The loop writes rows into a preallocated ring (no allocation, no I/O in the cycle); a writer thread
 appends the new rows and the queued events and flushes every gateway.record_flush_s, so a crash
@@ -38,8 +40,8 @@ import numpy as np
 from gateway.config import AXIS_NAMES, CellConfig
 from gateway.states import STATES
 
-FORMAT_VERSION = 2
-"""2: the header holds the config and a dtype numpy takes as it is; cycle rows have `held`."""
+FORMAT_VERSION = 3
+"""2: the header holds the config and a dtype numpy takes as it is; cycle rows have `held`. 3: `sync`."""
 
 CYCLE_DTYPE = np.dtype(
     [
@@ -55,6 +57,7 @@ CYCLE_DTYPE = np.dtype(
         ("jitter_us", "<f4"),
         ("busy_us", "<f4"),
         ("held", "u1"),
+        ("sync", "<u8"),
     ]
 )
 

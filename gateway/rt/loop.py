@@ -237,9 +237,16 @@ class RtLoop:
         self.cycle = 0
         self.t0_ns: int | None = None
         self.scheduling = ""
-        self.held = False
-        """The previous cycle's RPDOs may have missed their SYNC: this cycle repeats its targets."""
-        self.applied = SyncHistory(_HIST, [0] * 5)
+        self.bridge = cfg.extrapolation_cycles if master.layout.counted else 0
+        """SYNCs a drive bridges without a set-point (0: it holds the last; gateway.master.layout)."""
+        self._target_sync = 0
+        """The SYNC number the last RPDOs were written for."""
+        self._plan_sync: int | None = None
+        """The SYNC number the plan's last sample streamed stands for: the SYNC it was written for,
+        less the SYNCs the drives held (beyond what they bridge) while the loop wrote nothing."""
+        self._latched = (0, 0)
+        """(SYNC number, lag) of the newest targets written before their SYNC: what the drives latched."""
+        self.applied = SyncHistory(_HIST, [0] * 5, self.bridge)
         """The targets each SYNC latched (gateway.rt.history): what a TPDO's following error is against."""
         self.actual_history: list[tuple] = [(-math.inf, (0,) * 5)] * _ACTUAL_HISTORY
         """(stamp of a SYNC, actual counts its TPDOs reported), a ring the loop writes once a cycle."""
@@ -394,14 +401,25 @@ class RtLoop:
             self.enabled[i] = on
         if self.state in (S.DISABLED, S.ENABLING) and all(self.enabled):
             self._set_state(S.IDLE)
-        held = self.held
-        if not held:
+        # the plan's sample for the SYNC these targets are for (see the module docstring)
+        target_sync = master.sync_count + 1
+        if self._plan_sync is None:
+            self._latched = (target_sync - 1, 0)
+            self._plan_sync = target_sync - 1
+        latched, lag = self._latched
+        bridged = target_sync - latched - 1
+        lag += max(0, bridged - self.bridge)
+        steps = max(0, target_sync - lag - self._plan_sync)
+        self._plan_sync += steps
+        self._target_sync = target_sync
+        held = bridged > 0
+        if steps:
             pending = self.pending  # 2. correction: the replanned rest of the plan, at a cycle boundary
             if pending is not None and self._take_replan(*pending):
                 self.pending = None
             pb = self.playback
             if pb is not None:
-                q, self.pose = pb.advance()
+                q, self.pose = pb.advance(steps)
                 ahead = pb.sample(pb.u + self.cfg.gateway.limit_margin_cycles * pb.step * pb.rate)[0]
             else:
                 q = ahead = self.hold_q
@@ -426,11 +444,13 @@ class RtLoop:
                 if not self.enabled[i]:
                     cmd[i] = links[i].actual
         # 4. RPDOs, before the SYNC ----------------------------------------------------------------
-        synced = master.sync_count
-        self.applied.put(synced + 1, list(cmd))
+        synced = target_sync - 1
+        self.applied.put(target_sync, list(cmd))
         master.write_targets(cmd)
         written = clock.now_ns()
         written_wall = time.time()
+        if self.bridge:  # what the drives go on from, whenever it reaches them
+            self._latched = (target_sync, lag)
         # 5. read, 6. SYNC ------------------------------------------------------------------------
         clock.nap_until(deadline - self.read_ns)
         read_start = clock.now_ns()
@@ -439,8 +459,19 @@ class RtLoop:
         stall = None
         if master.kernel_sync:
             # from the kernel (socketcan BCM): the cycle follows the SYNC it reads back
-            if not master.wait_sync(synced, 4 * self.period_ns / 1e9):
+            came = master.wait_sync(synced, 4 * self.period_ns / 1e9)
+            if not came:
                 self.stats.missed += 1
+            # latched if that SYNC went out after the last RPDO was handed to the bus (its kernel
+            # receive stamp later than the wall time the send returned); none yet: the next cycle
+            # writes the same targets for it again
+            late = not (came and master.last_sync_stamp > written_wall)
+            if not late:
+                self._latched = (target_sync, lag)
+            # and the SYNCs queued behind it (the loop late): the next targets are for the SYNC after
+            # the newest one out. Stopping at the first left the loop a SYNC behind for good: every
+            # RPDO after its SYNC, every SYNC bridged (or, without bridging, held)
+            master.read()
             sent = master.last_sync_ns
             sync_stamp = master.last_sync_stamp
             deadline = (self._last_sync_ns or sent - self.period_ns) + self.period_ns
@@ -450,11 +481,9 @@ class RtLoop:
                 self.stats.missed += gap
                 if gap * self.period_ns > self.stall_ns:
                     stall = gap * self.period_ns
-            # latched only if the newest SYNC went out after the last RPDO was handed to the bus
-            late = not master.last_sync_stamp > written_wall
-            self.held = late
-        else:  # produced here at the deadline, always after this cycle's RPDOs: nothing to hold
+        else:  # produced here at the deadline, always after this cycle's RPDOs: always latched
             late = written > deadline
+            self._latched = (target_sync, lag)
             clock.sleep_until(deadline)
             sent = clock.now_ns()  # the frame is handed to the bus now
             # the switch interval back before the SYNC's send: the send gives up the GIL, and
@@ -651,6 +680,7 @@ class RtLoop:
         row["jitter_us"] = jitter / 1000.0
         row["busy_us"] = busy / 1000.0
         row["held"] = held
+        row["sync"] = self._target_sync
         rec.commit()
 
     # -- job progress (in the cycle) ----------------------------------------------------------------

@@ -71,16 +71,18 @@ class Playback:
         k = self.rate * self.step
         return [(bj - aj) * k for aj, bj in zip(a, b)]
 
-    def advance(self) -> tuple[list[float], list[float]]:
-        """Next sample: (axis values q, planned pose), then move u on by rate."""
-        if self._ramp is not None:
-            r0, r1, cycles, k = self._ramp
-            k += 1
-            self.rate = r0 + (r1 - r0) * 0.5 * (1.0 - math.cos(math.pi * k / cycles))
-            self._ramp = None if k >= cycles else (r0, r1, cycles, k)
-            if self._ramp is None:
-                self.rate = r1
-        self.u = min(self.u + self.rate * self.step, self.n - 1.0)
+    def advance(self, cycles: int = 1) -> tuple[list[float], list[float]]:
+        """The sample `cycles` cycles on (more than one after SYNCs the drives bridged): (axis values
+        q, planned pose), u moved on by the rate of each cycle."""
+        for _ in range(cycles):
+            if self._ramp is not None:
+                r0, r1, ramp_cycles, k = self._ramp
+                k += 1
+                self.rate = r0 + (r1 - r0) * 0.5 * (1.0 - math.cos(math.pi * k / ramp_cycles))
+                self._ramp = None if k >= ramp_cycles else (r0, r1, ramp_cycles, k)
+                if self._ramp is None:
+                    self.rate = r1
+            self.u = min(self.u + self.rate * self.step, self.n - 1.0)
         return self.sample(self.u)
 
     def sample(self, u: float) -> tuple[list[float], list[float]]:

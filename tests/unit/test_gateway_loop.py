@@ -428,20 +428,29 @@ class KernelSyncBus:
         self.armed = (cob_id, due, seconds)
 
 
+@pytest.mark.parametrize("extrapolation_ms", [50.0, 0.0])
 @pytest.mark.parametrize("cycles", [1.5, 5.0])
-def test_rpdos_straddling_kernel_timed_syncs_are_held_and_no_drive_sees_a_double_step(cell, cycles):
+def test_rpdos_straddling_kernel_timed_syncs_never_give_a_drive_a_double_step(cell, cycles, extrapolation_ms):
     """The loop stalled between node 3's and node 4's RPDO for 1.5 and 5 cycles while the SYNC
-    keeps its own time, every axis at 0.9 vmax: without the hold, nodes 4 and 5 would latch two
-    plan steps at the next SYNC (1.8 vmax, the drives' 0x8400 at their 1.5 tolerance). The SYNC
-    thread is an ordinary Python thread, which a loaded machine delays: the enable sequence, which
-    waits for SYNCs, gets 3 s (one run in 12 missed 0.5 s beside the soak)."""
+    keeps its own time, every axis at 0.9 vmax: nodes 4 and 5 must not latch two plan steps at the
+    next SYNC (1.8 vmax, the drives' 0x8400 at their 1.5 tolerance). With set-point extrapolation
+    (the default) the drives bridge the SYNCs they got no set-point for, a late one included, and
+    the plan keeps to the SYNCs; without it the loop repeats the targets until they made a SYNC.
+    The SYNC thread is an ordinary Python thread, which a loaded machine delays: the enable
+    sequence, which waits for SYNCs, gets 3 s (one run in 12 missed 0.5 s beside the soak)."""
     kernel = KernelSyncBus()
     # sync_source loop: activate() leaves the SYNC to the one make() started
-    cfg, _drives, gw = stall_cell(
-        cell, kernel, stall_limit_ms=2000.0, sync_source="loop", enable_timeout_s=3.0
+    cfg, drives, gw = stall_cell(
+        cell,
+        kernel,
+        stall_limit_ms=2000.0,
+        sync_source="loop",
+        enable_timeout_s=3.0,
+        setpoint_extrapolation_ms=extrapolation_ms,
     )
     loop = gw.loop
     assert gw.sync_source == "kernel (socketcan BCM)"
+    assert loop.bridge == (25 if extrapolation_ms else 0)
     at = loop.cycle + 750  # at full speed
     kernel.stall(gw.master.links[3].target_pdo.cob_id, lambda: loop.cycle >= at, cycles * cfg.cycle_s)
     plan = fast_line(cfg, loop.current_q(), 0.9, 3.0)
@@ -453,9 +462,18 @@ def test_rpdos_straddling_kernel_timed_syncs_are_held_and_no_drive_sees_a_double
     gw.record.flush()
     _, rows, _ = read_record(gw.record.path)
     assert rows["held"].sum() >= 1, "the straddled SYNC left no held cycle"
+    if extrapolation_ms:
+        assert drives["B2"].bridged_syncs >= 1 and drives["C"].bridged_syncs >= 1
     cpu = np.array([cfg.axes[n].counts_per_unit for n in AXIS_NAMES])
     vmax = np.array([cfg.axes[n].vmax for n in AXIS_NAMES])
+    # per SYNC: with extrapolation, a cycle after bridged SYNCs steps over them (their number is in
+    # the record); without, the plan steps once a cycle
+    syncs = np.diff(rows["sync"].astype(np.int64))[:, None]
     step = np.abs(np.diff(rows["cmd"], axis=0)) / cpu
+    # no SYNC since the last cycle (the SYNC itself late): the same targets for it again
+    assert (syncs >= 0).all() and (step[syncs[:, 0] == 0] == 0).all()
+    if extrapolation_ms:
+        step /= np.maximum(syncs, 1)
     assert (step <= vmax * cfg.cycle_s + 2 / cpu).all(), step.max(axis=0) / (vmax * cfg.cycle_s)
 
 

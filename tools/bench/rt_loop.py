@@ -56,7 +56,7 @@ from gateway.busload import bus_load
 from gateway.canbus import MULTICAST_GROUP, foreign_interfaces, open_bus
 from gateway.config import AXIS_NAMES, ConfigError, load_config
 from gateway.master import Master, MasterError
-from gateway.master.layout import LAYOUTS
+from gateway.master.layout import layout_of
 from gateway.rt.clock import set_threads_realtime
 from gateway.rt.loop import Job, RtLoop
 from gateway.rt.stats import CycleStats
@@ -185,7 +185,7 @@ def run(
     finally:
         master.close()
         stop_drives(drives)
-    load = bus_load(LAYOUTS[cfg.gateway.pdo_layout], 5, cycle_ms, cfg.can.bitrate)
+    load = bus_load(layout_of(cfg), 5, cycle_ms, cfg.can.bitrate)
     return {
         "jitter_us": {k: round(v, 2) for k, v in summary["jitter_us"].items()},
         "late": summary["late"],

@@ -112,12 +112,12 @@ def text(d: dict) -> str:
 def run(args: argparse.Namespace) -> int:
     from gateway.busload import bus_load
     from gateway.config import AXIS_NAMES
-    from gateway.master.layout import LAYOUTS
+    from gateway.master.layout import layout_of
 
     if args.measure is not None and args.measure <= 0:
         raise CliError(f"--measure must be > 0 s, not {args.measure:g}")
     cfg = bus_config_of(args)
-    load = bus_load(LAYOUTS[cfg.gateway.pdo_layout], len(AXIS_NAMES), cfg.cycle_ms, cfg.can.bitrate)
+    load = bus_load(layout_of(cfg), len(AXIS_NAMES), cfg.cycle_ms, cfg.can.bitrate)
     out = {"computed": load.as_dict(cfg.gateway.max_bus_load)}
     if args.measure is not None:
         out["measured"] = measure(cfg, args.measure)
