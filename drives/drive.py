@@ -84,6 +84,7 @@ _ABORT_INCOMPATIBLE = 0x06040043  # general parameter incompatibility
 
 # Objects the drive computes on read (the LocalNode's store holds everything else).
 _LIVE = {0x6041, 0x6061, 0x6062, 0x6064, 0x606C, 0x60F4, 0x603F, 0x1001, 0x1003, 0x2000}
+_SAMPLE_COUNTER = (0x2001, 3)  # the SYNC counter a TPDO samples at (the rest of 0x2001 is stored)
 
 
 @dataclass
@@ -331,6 +332,8 @@ class SimDrive:
     # ----- the dictionary --------------------------------------------------------------------------
 
     def _on_read(self, index: int, subindex: int, od) -> int | None:
+        if (index, subindex) == _SAMPLE_COUNTER:
+            return self.sync_counter or 0
         if index not in _LIVE:
             return None
         if index == 0x6041:

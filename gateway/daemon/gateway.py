@@ -218,7 +218,7 @@ class Gateway:
         self.loop.require("start a job", S.IDLE)
         plan = plan_path(self.cfg, path_B=job_file.path_B)
         plans = [plan]
-        q_now = np.array(self.loop.current_q())
+        q_now = np.array(self.loop.commanded_q())
         gap = np.abs(np.asarray(plan.q[0]) - q_now)
         if (gap > np.array(self.loop.end_tol)).any():
             plans.insert(0, self._plan_move(q_now, plan.pose[0]))
@@ -290,7 +290,7 @@ class Gateway:
         self.loop.require("move", S.IDLE)
         pose = np.asarray(pose, dtype=float)
         self.platform.inverse(pose)  # workspace and limits: a clear error naming the axis
-        plan = self._plan_move(np.array(self.loop.current_q()), pose)
+        plan = self._plan_move(np.array(self.loop.commanded_q()), pose)
         self.loop.move(plan)
         return plan
 

@@ -19,7 +19,7 @@ import time
 
 from gateway.config import CellConfig
 from gateway.messaging import open_session
-from gateway.rt.clock import set_threads_realtime
+from gateway.rt.clock import lock_memory, set_threads_realtime
 
 from .corrections import CorrectionWorker
 from .gateway import Gateway
@@ -85,6 +85,7 @@ def run_daemon(cfg: CellConfig, stop: threading.Event | None = None, drives=None
     """
     stop = stop or threading.Event()
     _fix_mmap_threshold()
+    memory = lock_memory() if cfg.gateway.rt_priority > 0 else "not locked (gateway.rt_priority = 0)"
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
@@ -119,6 +120,7 @@ def run_daemon(cfg: CellConfig, stop: threading.Event | None = None, drives=None
                 "fields": {
                     "state": gateway.loop.state,
                     "scheduling": gateway.loop.scheduling,
+                    "memory": memory,
                     "sync": gateway.sync_source,
                 }
             },

@@ -13,9 +13,10 @@ the cycle can drop from 1.51 ms to 1.26 ms; 1 ms for five axes needs CAN FD or t
 
 With set-point extrapolation on (`gateway.setpoint_extrapolation_ms`, the default) `layout_of`
 adds one byte to the RPDO that carries the target, the set-point counter 0x2001:1 (the SYNC counter
-the set-point is meant for), and the SYNC carries its CiA 301 counter (1..gateway.cia.SYNC_COUNTER_OVERFLOW):
-a drive latches a set-point only at its own SYNC and bridges a SYNC it got none for
-(gateway.rt.loop). The standard layout's RPDO1 is then 7 bytes.
+the set-point is meant for), and one to the TPDO that carries the position, 0x2001:3 (the counter of
+the SYNC it sampled at); the SYNC carries its CiA 301 counter (1..gateway.cia.SYNC_COUNTER_OVERFLOW).
+A drive bridges a SYNC it got no set-point for (gateway.rt.loop), and every position is measured
+against the SYNC it answers, however late it comes. The standard layout's PDOs are then 7 bytes.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from dataclasses import dataclass, replace
 CONTROLWORD = (0x6040, 0, 16)
 TARGET_POSITION = (0x607A, 0, 32)
 SETPOINT_COUNTER = (0x2001, 1, 8)
+SAMPLE_COUNTER = (0x2001, 3, 8)
 STATUSWORD = (0x6041, 0, 16)
 POSITION_ACTUAL = (0x6064, 0, 32)
 
@@ -61,12 +63,19 @@ class PdoLayout:
         return 1 if self.counted else 0
 
     def with_setpoint_counter(self) -> PdoLayout:
-        """This layout with the set-point counter mapped after the target position."""
-        rpdos = tuple(
-            replace(spec, objects=(*spec.objects, SETPOINT_COUNTER)) if TARGET_POSITION in spec.objects else spec
-            for spec in self.rpdos
+        """This layout with the counters mapped after the target and the position actual value."""
+
+        def add(specs: tuple[PdoSpec, ...], after: tuple, counter: tuple) -> tuple[PdoSpec, ...]:
+            return tuple(
+                replace(spec, objects=(*spec.objects, counter)) if after in spec.objects else spec for spec in specs
+            )
+
+        return replace(
+            self,
+            rpdos=add(self.rpdos, TARGET_POSITION, SETPOINT_COUNTER),
+            tpdos=add(self.tpdos, POSITION_ACTUAL, SAMPLE_COUNTER),
+            counted=True,
         )
-        return replace(self, rpdos=rpdos, counted=True)
 
 
 STANDARD = PdoLayout(

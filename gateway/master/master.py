@@ -352,7 +352,10 @@ class Master:
         drives keep getting their SYNC in time.
         """
         target = self.sync_count
-        waiting = [link for link in self.links if link.feedback_sync >= target - 1]
+        # a node whose TPDOs name their SYNC may be behind by several (its thread not yet through
+        # the SYNCs queued for it): waited for while it answers at all
+        behind = 1 if not self.layout.counted else SYNC_COUNTER_OVERFLOW // 4
+        waiting = [link for link in self.links if link.feedback_sync >= target - behind]
         return self.read(lambda: all(link.feedback_sync >= target for link in waiting), timeout_s)
 
     # -- reception in the cyclic phase ------------------------------------------------------------
@@ -440,7 +443,10 @@ class Master:
             link.statusword = values.get(0x6041, link.statusword)
             if 0x6064 in values:
                 link.actual = values[0x6064]
-                link.feedback_sync = self.sync_count
+                counter = values.get(0x2001)  # the SYNC it sampled at, in a counted layout
+                link.feedback_sync = self.sync_count - (
+                    0 if counter is None else (self.sync_counter - counter) % SYNC_COUNTER_OVERFLOW
+                )
 
         return on_tpdo
 

@@ -17,6 +17,7 @@ from collections.abc import Callable
 from typing import Protocol
 
 _PR_SET_TIMERSLACK = 29
+_MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
 
 
 class Clock(Protocol):
@@ -139,6 +140,25 @@ def set_realtime(priority: int) -> str:
     except (PermissionError, OSError) as exc:
         return f"normal scheduling: SCHED_FIFO {priority} refused ({exc.strerror or exc})"
     return f"SCHED_FIFO priority {priority}"
+
+
+def lock_memory() -> str:
+    """Lock the process's pages in RAM (mlockall, current and future, each once it is touched), as
+    real-time processes do (cyclictest -m); returns what happened.
+
+    A page of the loop's code or data that the kernel evicted under memory pressure costs a major
+    fault when the loop touches it again: inside UML, whose files come through hostfs from a host
+    with a cold page cache, the loop stood still for 264-376 ms at rest while a client process
+    started and read its files (the gateway's stall fault). MCL_ONFAULT: without it every new
+    mapping (a thread's 8 MB stack, an allocator's arena) is faulted in whole at once, and the loop
+    stood still for 554 ms at rest as the daemon started its Zenoh threads."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) != 0:
+            return f"not locked ({os.strerror(ctypes.get_errno())})"
+    except (OSError, AttributeError) as exc:
+        return f"not locked ({exc})"
+    return "locked"
 
 
 def compute_thread(target: Callable[..., object], name: str, args: tuple = ()):

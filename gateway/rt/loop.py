@@ -50,7 +50,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from gateway.cia import NMT_OPERATIONAL
+from gateway.cia import NMT_OPERATIONAL, SYNC_COUNTER_OVERFLOW
 from gateway.config import AXIS_NAMES, CellConfig
 from gateway.errors import CellgateError
 from gateway.kinematics import PosePlatform
@@ -68,7 +68,8 @@ from .stats import CycleStats
 log = logging.getLogger(__name__)
 S = LoopState
 _STATE_INDEX = {s: i for i, s in enumerate(STATES)}
-_HIST = 8
+_HIST = SYNC_COUNTER_OVERFLOW
+"""SYNCs of targets and stamps kept: as far back as a TPDO's SYNC counter can name its SYNC."""
 _SETTLE_S = 5.0
 _STATUS_WINDOW = 2048
 _COMMAND_TIMEOUT_S = 5.0
@@ -773,6 +774,13 @@ class RtLoop:
         """Actual axis values of the last cycle."""
         snap = self.snapshot_now
         return [c / p for c, p in zip(snap.actual, self.cpu)]
+
+    def commanded_q(self) -> list[float]:
+        """The axis values the drives were last commanded: where a new move starts. From the actual
+        values it starts a following error away from what the drives hold, a step (EMCY 0x8400
+        when a move followed one still settling, in-process at 2 ms)."""
+        snap = self.snapshot_now
+        return [c / p for c, p in zip(snap.cmd, self.cpu)]
 
     def begin_enabling(self) -> None:
         self.submit(lambda: self._set_state(S.ENABLING))

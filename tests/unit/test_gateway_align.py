@@ -54,6 +54,7 @@ def cell(tmp_path):
     channel = f"align-{next(_channels)}"
     cfg = load_config(
         overrides={
+            "cycle_ms": 4.0,  # in one process with the loop the simulated drives keep up (test_gateway_loop)
             "can": {"channel": channel},
             "zenoh": {"endpoint": f"tcp/127.0.0.1:{_free_port()}"},
             "gateway": {

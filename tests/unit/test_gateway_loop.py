@@ -53,6 +53,11 @@ def line_plan(cfg, q0, q1, seconds: float) -> LinePlan:
     return LinePlan(cfg.cycle_s, q, PosePlatform.from_config(cfg).forward(q))
 
 
+def n_cycles(cfg, seconds: float) -> int:
+    """Cycles (and plan samples, at the cycle's dt) in `seconds`."""
+    return round(seconds / cfg.cycle_s)
+
+
 def wait_for(predicate, timeout: float = 20.0, loop=None) -> None:
     deadline = time.monotonic() + timeout
     while not predicate():
@@ -68,6 +73,10 @@ def cell(tmp_path):
         """kernel_sync: the gateway's bus, timing SYNC as socketcan's broadcast manager does."""
         channel = f"gw-test-{next(_channels)}"
         over = {
+            # 4 ms, not the cell's 2: in one process with the loop, five simulated drives need about
+            # 0.6 ms a SYNC on the 2-core CI machine, the loop 1-1.5 ms; at 2 ms they fell 100 SYNCs
+            # behind (their TPDOs say which SYNC they answer: feedback lost, rightly)
+            "cycle_ms": 4.0,
             "can": {"channel": channel},
             "gateway": {"record_dir": str(tmp_path), "feedback_loss_cycles": 100},
             "drives": {"sync_loss_periods": 100},
@@ -172,11 +181,11 @@ def test_pause_stops_on_the_path_and_resume_completes(cell):
     loop = gw.loop
     plan = line_plan(cfg, loop.current_q(), Q1, 2.0)
     loop.start_job(Job("line", [plan], id=1))
-    wait_for(lambda: loop.playback.u > 300)
+    wait_for(lambda: loop.playback.u > n_cycles(cfg, 0.6))
     loop.pause()
     wait_for(lambda: loop.state == "PAUSED")
     at = loop.job.paused_at
-    assert 300 < at["index"] < len(plan.q) - 1
+    assert n_cycles(cfg, 0.6) < at["index"] < len(plan.q) - 1
     paused_q = np.array([at["axes"][n] for n in AXIS_NAMES])
     assert np.allclose(
         plan.q[int(at["index"])], paused_q, atol=np.abs(np.diff(plan.q, axis=0)).max()
@@ -202,7 +211,7 @@ def test_emcy_stops_job_with_cause_and_resume_after_reset_completes(cell):
     loop = gw.loop
     plan = line_plan(cfg, loop.current_q(), Q1, 2.0)
     loop.start_job(Job("line", [plan], id=1))
-    wait_for(lambda: loop.playback.u > 200)
+    wait_for(lambda: loop.playback.u > n_cycles(cfg, 0.4))
     drives["B1"].write(0x2000, 4, 0x5441)  # inject a fault: the drive sends EMCY and goes to FAULT
     wait_for(lambda: loop.state == "FAULT")
     assert loop.fault.axis == "B1" and loop.fault.kind in ("emcy", "drive_fault")
@@ -210,7 +219,7 @@ def test_emcy_stops_job_with_cause_and_resume_after_reset_completes(cell):
     wait_for(lambda: loop.job.paused_at is not None)
     assert loop.job.state == "faulted"
     paused = loop.job.paused_at["index"]
-    assert 200 < paused < len(plan.q) - 1
+    assert n_cycles(cfg, 0.4) < paused < len(plan.q) - 1
     result = gw.reset()
     assert result["re_enabled"] == ["B1"] and loop.state == "PAUSED"
     loop.resume()
@@ -224,7 +233,7 @@ def test_silenced_drive_stops_all_axes_within_heartbeat_timeout(cell):
     loop = gw.loop
     plan = line_plan(cfg, loop.current_q(), Q1, 3.0)
     loop.start_job(Job("line", [plan], id=1))
-    wait_for(lambda: loop.playback.u > 100)
+    wait_for(lambda: loop.playback.u > n_cycles(cfg, 0.2))
     last_hb = gw.master.links[1].heartbeat_ns
     drives["Y"].silence(True)
     wait_for(lambda: loop.state == "FAULT")
@@ -305,7 +314,7 @@ def test_replanned_plan_is_swapped_in_at_its_index_without_a_step(cell):
     loop = gw.loop
     plan = line_plan(cfg, loop.current_q(), Q1, 2.0)
     loop.start_job(Job("line", [plan], id=1))
-    wait_for(lambda: loop.playback.u > 100)
+    wait_for(lambda: loop.playback.u > n_cycles(cfg, 0.2))
     old = loop.playback
     index = int(old.u) + 40
     rest = plan.q[index:].copy()
@@ -386,7 +395,7 @@ def stall_cell(cell, kernel_sync: KernelSyncBus | None = None, cycle_ms: float |
 def test_a_stalled_loop_at_09_vmax_never_faults_a_drive(cell, cycles):
     cfg, _drives, gw = stall_cell(cell, stall_limit_ms=2000.0)
     loop = gw.loop
-    stalled_fast_line(cfg, loop, 750, cycles * cfg.cycle_s)  # at full speed
+    stalled_fast_line(cfg, loop, n_cycles(cfg, 1.5), cycles * cfg.cycle_s)  # at full speed
     wait_for(lambda: loop.state in ("IDLE", "FAULT"), loop=loop)
     assert loop.fault is None and loop.job.state == "completed"
     assert all(link.state == "OPERATION ENABLED" for link in gw.master.links)
@@ -450,8 +459,8 @@ def test_rpdos_straddling_kernel_timed_syncs_never_give_a_drive_a_double_step(ce
     )
     loop = gw.loop
     assert gw.sync_source == "kernel (socketcan BCM)"
-    assert loop.bridge == (25 if extrapolation_ms else 0)
-    at = loop.cycle + 750  # at full speed
+    assert loop.bridge == (cfg.extrapolation_cycles if extrapolation_ms else 0) and loop.bridge != 1
+    at = loop.cycle + n_cycles(cfg, 1.5)  # at full speed
     kernel.stall(gw.master.links[3].target_pdo.cob_id, lambda: loop.cycle >= at, cycles * cfg.cycle_s)
     plan = fast_line(cfg, loop.current_q(), 0.9, 3.0)
     loop.start_job(Job("fast", [plan], id=1))
@@ -483,7 +492,7 @@ def test_a_stall_beyond_the_stall_limit_stops_every_axis_along_the_path(cell):
     recorded index; reset and resume complete it."""
     cfg, _drives, gw = stall_cell(cell)
     loop = gw.loop
-    plan = stalled_fast_line(cfg, loop, 750, 0.4)
+    plan = stalled_fast_line(cfg, loop, n_cycles(cfg, 1.5), 0.4)
     wait_for(lambda: loop.state == "FAULT", loop=loop)
     assert loop.fault.kind == "stall" and "stall_limit_ms 250" in loop.fault.message, loop.fault
     wait_for(lambda: loop.job.paused_at is not None, loop=loop)
@@ -504,7 +513,7 @@ def test_a_faulted_slider_stops_its_partner_at_the_planned_pitch(cell, faulted):
     loop = gw.loop
     plan = fast_line(cfg, loop.current_q(), 0.9, 3.0)
     loop.start_job(Job("fast", [plan], id=1))
-    wait_for(lambda: loop.playback.u > 900)  # at full speed
+    wait_for(lambda: loop.playback.u > n_cycles(cfg, 1.8))  # at full speed
     drives[faulted].write(0x2000, 4, 0x5441)  # the drive faults and brakes on its own ramp
     wait_for(lambda: loop.state == "FAULT")
     wait_for(lambda: loop.playback is None or loop.playback.stopped)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -98,6 +99,11 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     drives.start()
     gc.freeze()  # the dictionaries and modules loaded so far never need collecting: no 20 ms gen-2 pauses
+    memory = None
+    if os.sched_getscheduler(0) == os.SCHED_FIFO:  # started real-time (chrt), as a drive answers in time
+        from gateway.rt.clock import lock_memory
+
+        memory = lock_memory()
     try:
         for line in commands:
             drives.control(line)
@@ -107,6 +113,7 @@ def run(args: argparse.Namespace) -> int:
                     "ready": True,
                     "bus": f"{cfg.can.interface}:{cfg.can.channel}",
                     "nodes": {d.name: d.node.id for d in drives},
+                    **({"memory": memory} if memory else {}),
                 }
             ),
             flush=True,
