@@ -143,6 +143,7 @@ class SimDrive:
         self.mode = MODE_CSP
         self.controlword = 0
         self.target = self.motor.counts  # last received 0x607A
+        self.target_fresh = False  # received since the last SYNC
         self.demand = float(self.motor.counts)  # position demand the loop follows
         self.error_code = 0
         self.error_register = 0
@@ -638,6 +639,10 @@ class SimDrive:
         self.setpoint = new
 
     def _latch_csp_target(self, dt: float) -> None:
+        if self.node.nmt.state != "OPERATIONAL":  # no RPDO can come: hold, and go on from nothing older
+            self._reset_extrapolation()
+            return
+        fresh, self.target_fresh = self.target_fresh, False
         target = self.target
         limit = self._p[(0x2001, 2)]
         if limit and self._counted and self.sync_counter is not None:
@@ -650,6 +655,8 @@ class SimDrive:
                 if age > limit:
                     return  # too old to go on from: hold
                 target = target + age * self.setpoint_velocity
+        elif not fresh:
+            return  # no target since the last: hold (after an extrapolation, not back to the old one)
         low, high = self._p[(0x607D, 1)], self._p[(0x607D, 2)]
         if self.setpoint_age:
             target = min(max(target, low), high)  # extrapolated: stop at the limits, not fault
@@ -705,6 +712,7 @@ class SimDrive:
 
     def _target(self, value: int) -> None:
         self.target = value
+        self.target_fresh = True
 
     def _set_mode(self, mode: int) -> None:
         self.mode = mode
