@@ -106,12 +106,12 @@ class Supervisor:
                 )
         if check_feedback:
             for link in links:
-                if sync_count - link.feedback_sync > self.feedback_loss_cycles:
+                if sync_count - link.feedback_at > self.feedback_loss_cycles:
                     return Fault(
                         "feedback",
                         link.axis,
                         f"no position feedback from {link.label} "
-                        f"for {sync_count - link.feedback_sync} cycles",
+                        f"for {sync_count - link.feedback_at} cycles",
                     )
         if consecutive_overruns >= self.overrun_limit:
             return Fault("overrun", None, f"{consecutive_overruns} consecutive cycles overran their deadline")

@@ -340,7 +340,7 @@ class Gateway:
         links = master.links if links is None else links
 
         def stale() -> list:
-            return [lk for lk in links if master.sync_count - lk.feedback_sync > fresh_cycles]
+            return [lk for lk in links if master.sync_count - lk.feedback_at > fresh_cycles]
 
         try:
             self._wait(lambda: not stale(), timeout, "position feedback")

@@ -98,6 +98,8 @@ class AxisLink:
     statusword: int = 0
     feedback_sync: int = -1
     """SYNC number (Master.sync_count) the last position feedback answered."""
+    feedback_at: int = -1
+    """Master.sync_count when it arrived: a drive that answers late is behind, not silent."""
     heartbeat_ns: int = 0
     """time.monotonic_ns() of the last heartbeat or boot-up (wall time even under a stepped clock)."""
     nmt_state: int = -1
@@ -444,6 +446,7 @@ class Master:
             if 0x6064 in values:
                 link.actual = values[0x6064]
                 counter = values.get(0x2001)  # the SYNC it sampled at, in a counted layout
+                link.feedback_at = self.sync_count
                 link.feedback_sync = self.sync_count - (
                     0 if counter is None else (self.sync_counter - counter) % SYNC_COUNTER_OVERFLOW
                 )
