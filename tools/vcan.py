@@ -117,6 +117,17 @@ class Result:
     stderr: str
 
 
+def _memory_dir(mem: str) -> str | None:
+    """/dev/shm if it has room for UML's memory (`mem`, e.g. "1G") and a margin, else TMPDIR's default."""
+    units = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30}
+    need = int(mem[:-1]) * units[mem[-1].upper()] if mem[-1:].upper() in units else int(mem)
+    try:
+        st = os.statvfs("/dev/shm")
+    except OSError:
+        return None
+    return "/dev/shm" if st.f_bavail * st.f_frsize > 2 * need else None
+
+
 def unavailable_reason() -> str | None:
     """Why the harness cannot run on this machine, or None if it can (not booting it)."""
     if platform.system() != "Linux":
@@ -188,7 +199,8 @@ def run(
         return Result(HARNESS_FAILED, "", f"vcan harness: {reason}\n")
     job_env = {k: v for k, v in (os.environ if env is None else env).items() if k not in _DROP_ENV}
     job_env |= {"CELLGATE_IN_UML": "1", **_NO_AVX}
-    with tempfile.TemporaryDirectory(prefix="cellgate-vcan-") as tmp:
+    with contextlib.ExitStack() as stack:
+        tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="cellgate-vcan-"))
         d = Path(tmp)
         files = {name: d / name for name in ("job.sh", "init.sh", "out", "err", "rc")}
         files["job.sh"].write_text(_job_script(cmd, Path(cwd or os.getcwd()).resolve(), job_env))
@@ -220,8 +232,12 @@ def run(
         ]
         for t in tails:
             t.start()
-        # UML keeps its guest memory in a file under TMPDIR: our private directory.
-        uml_env = {**os.environ, "TMPDIR": tmp}
+        # UML keeps its guest memory in a file under TMPDIR: our private directory, in tmpfs where
+        # there is one. On disk the host may page that file out like any page cache (this machine's
+        # DAMON does, its scheme "pageout" on physical memory): UML then stands still, its loop
+        # 264-392 ms at rest, its drives' heartbeats 345 ms late; tmpfs without swap stays in RAM.
+        mem_dir = stack.enter_context(tempfile.TemporaryDirectory(prefix="cellgate-uml-", dir=_memory_dir(mem)))
+        uml_env = {**os.environ, "TMPDIR": mem_dir}
         proc = subprocess.Popen(
             boot,
             stdin=subprocess.DEVNULL,

@@ -23,16 +23,20 @@
   drive drops out (its own quick stop), the other follows it at the planned difference.
 - snapshot: an immutable `Snapshot` of the cycle's outcome, which status readers take without a lock.
 
-Late and lost cycles are safe by design. A drive latches, at each SYNC, the last target it
-received before it. When the loop sends the SYNC itself, the RPDOs always precede it, whatever the
-delay. With the kernel-timed SYNC (socketcan BCM) a late cycle can straddle a SYNC: some drives
-latch the new target, the others keep the old one, and next cycle's target would then be two plan
-steps from what they hold. So the plan advances only after a cycle whose RPDOs were all written
-before a SYNC that went out after them (the SYNC's kernel receive timestamp is later than the wall
-time the last RPDO send returned); otherwise the next cycle sends the same targets again (`held`
-in the record). No drive ever sees a step beyond the plan's own step. The plan then runs one cycle
-behind the wall clock per held cycle, which the record shows; a stall longer than
-gateway.stall_limit_ms ends in the gateway's controlled stop.
+Late and lost cycles are safe by design. Each set-point names the SYNC it is for (the set-point
+counter, gateway.master.layout), and a drive's demand at each SYNC is its newest set-point
+extrapolated over its age at the velocity between its last two (drives.drive); past
+gateway.setpoint_extrapolation_ms it holds. So a SYNC the loop wrote nothing for in time (late,
+stalled, or a write straddling a kernel-timed SYNC: some drives got it before, the others after)
+is bridged on the path, and the plan keeps to the SYNCs: the targets written for SYNC n are the
+plan's sample n - lag, where lag counts only the SYNCs the drives held, beyond what they bridge
+(`_plan_sync`). No drive sees a step beyond the plan's own, nor stops and restarts after a gap it
+bridged. Without extrapolation (0 ms, drives that hold the last target) the plan advances only
+after a cycle whose RPDOs were all written before a SYNC that went out after them (the SYNC's
+kernel receive stamp later than the wall time the last RPDO send returned); otherwise the next
+cycle sends the same targets again. `held` in the record marks a cycle after bridged or held
+SYNCs, `sync` the SYNC each cycle's targets were for; a stall longer than gateway.stall_limit_ms
+ends in the gateway's controlled stop.
 
 Events (state changes, faults, job progress) leave the cycle through a queue to a writer thread:
 no I/O in the cycle. `update()` is one deterministic cycle on whatever clock is passed in: the same

@@ -175,9 +175,11 @@ def record_size(cfg, path: Path, poses_fused: int) -> dict:
     """The run record on disk against its prediction, and the record's own cycle figures."""
     _header, cycles, events = read_record(path)
     files = {p.name: p.stat().st_size for p in path.iterdir()}
-    # cycle slots on the loop's clock: a missed cycle leaves a slot without a row
+    # cycle slots on the loop's clock: a missed cycle leaves a slot without a row. The size is
+    # predicted from the rows: missed cycles are the machine's (record_cycles.missed), and a loaded
+    # 2-core machine missed 14 % of a 30 s run at 2 ms, which made a slot-based ratio 0.86
     slots = round((cycles["t_s"][-1] - cycles["t_s"][0]) / cfg.cycle_s) + 1 if len(cycles) else 0
-    predicted = slots * CYCLE_DTYPE.itemsize + poses_fused * POSE_EVENT_BYTES + files["header.json"]
+    predicted = len(cycles) * CYCLE_DTYPE.itemsize + poses_fused * POSE_EVENT_BYTES + files["header.json"]
     total = sum(files.values())
     jitter = np.abs(cycles["jitter_us"].astype(float))
     return {
