@@ -46,7 +46,7 @@ class GatewayConfig(Section):
         "at its absolute deadlines).",
     )
     setpoint_extrapolation_ms: Annotated[float, Field(ge=0, le=1000)] = Field(
-        50.0,
+        0.0,
         description="A drive that gets no set-point for a SYNC (the loop, the process or the machine late) "
         "goes on at its last set-point velocity for up to this long, then holds; the plan keeps to the "
         "SYNCs, so the axis never stops and restarts. Needs the SYNC counter and the set-point counter "

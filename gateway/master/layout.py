@@ -11,7 +11,7 @@ drive when it changes; faults also arrive at once by EMCY). It needs a drive tha
 event-driven TPDOs. Five axes then need 1005 bits worst case per cycle instead of 1205, so at 80%
 the cycle can drop from 1.51 ms to 1.26 ms; 1 ms for five axes needs CAN FD or two buses.
 
-With set-point extrapolation on (`gateway.setpoint_extrapolation_ms`, the default) `layout_of`
+With set-point extrapolation on (`gateway.setpoint_extrapolation_ms` above 0) `layout_of`
 adds one byte to the RPDO that carries the target, the set-point counter 0x2001:1 (the SYNC counter
 the set-point is meant for), and one to the TPDO that carries the position, 0x2001:3 (the counter of
 the SYNC it sampled at); the SYNC carries its CiA 301 counter (1..gateway.cia.SYNC_COUNTER_OVERFLOW).

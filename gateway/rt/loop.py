@@ -473,10 +473,11 @@ class RtLoop:
             late = not (came and master.last_sync_stamp > written_wall)
             if not late:
                 self._latched = (target_sync, lag)
-            # and the SYNCs queued behind it (the loop late): the next targets are for the SYNC after
-            # the newest one out. Stopping at the first left the loop a SYNC behind for good: every
-            # RPDO after its SYNC, every SYNC bridged (or, without bridging, held)
-            master.read()
+            # with bridging, also the SYNCs queued behind it (the loop late): the next targets are for
+            # the SYNC after the newest one out. Stopping at the first left the loop a SYNC behind
+            # for good on a loaded machine: every RPDO after its SYNC, every SYNC bridged
+            if self.bridge:
+                master.read()
             sent = master.last_sync_ns
             sync_stamp = master.last_sync_stamp
             deadline = (self._last_sync_ns or sent - self.period_ns) + self.period_ns

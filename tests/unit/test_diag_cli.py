@@ -173,7 +173,7 @@ def test_busload_measures_the_cycle_beside_the_budget(drives, capsys):
         task.stop()
         sync_bus.shutdown()
     c, m = out["computed"], out["measured"]
-    assert (c["nominal_bits"], c["worst_bits"], c["cycle_ms"]) == (1085, 1315, cfg.cycle_ms)
+    assert (c["nominal_bits"], c["worst_bits"], c["cycle_ms"]) == (997, 1205, cfg.cycle_ms)
     assert m["syncs"] >= 30 and m["cycle_ms"] == pytest.approx(10.0, rel=0.3)
     assert 0 < m["load"] < 0.05 and m["nominal_load"] <= m["load"]
 

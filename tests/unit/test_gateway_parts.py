@@ -79,15 +79,19 @@ def test_stuffing_never_below_nominal(n):
 
 
 def test_five_axes_at_2ms_fit_and_1ms_is_refused_with_the_arithmetic(cfg):
-    load = check_bus_load(cfg)  # with the SYNC counter and both PDO counters: 1 byte each more
-    assert (load.nominal_bits, load.worst_bits) == (1085, 1315)
-    assert load.worst_share == pytest.approx(0.6575)
+    load = check_bus_load(cfg)
+    assert (load.nominal_bits, load.worst_bits) == (997, 1205)
+    assert load.worst_share == pytest.approx(0.6025)
     with pytest.raises(BusLoadError) as err:
         check_bus_load(load_config(overrides={"cycle_ms": 1.0}))
     msg = str(err.value)
+    assert "120.5%" in msg and "1205 bits" in msg and "cycle_ms must be >= 1.506" in msg and "lean" in msg
+    # with the SYNC counter and both PDO counters (set-point extrapolation): a byte each more
+    counted = load_config(overrides={"cycle_ms": 1.0, "gateway": {"setpoint_extrapolation_ms": 50.0}})
+    with pytest.raises(BusLoadError) as err:
+        check_bus_load(counted)
+    msg = str(err.value)
     assert "131.5%" in msg and "1315 bits" in msg and "cycle_ms must be >= 1.644" in msg and "1.394 ms" in msg
-    uncounted = check_bus_load(load_config(overrides={"gateway": {"setpoint_extrapolation_ms": 0.0}}))
-    assert (uncounted.nominal_bits, uncounted.worst_bits) == (997, 1205)
 
 
 def test_lean_layout_needs_less_bus_time():
