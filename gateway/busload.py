@@ -2,7 +2,8 @@
 
 A classic CAN frame with an 11-bit identifier and n data bytes takes 47 + 8n bits before bit
 stuffing and up to 47 + 8n + floor((34 + 8n - 1) / 4) bits with worst-case stuffing (docs/rt-loop.md).
-One cycle carries one SYNC (0 bytes; 1 with its counter, gateway.master.layout) and, per axis, the PDOs due in that cycle. The gateway refuses
+One cycle carries one SYNC (0 bytes; 1 with its counter, gateway.master.layout) and, per axis,
+the PDOs due in that cycle. The gateway refuses
 a configuration whose worst-case share of the cycle exceeds `gateway.max_bus_load`.
 """
 

@@ -110,8 +110,7 @@ class Supervisor:
                     return Fault(
                         "feedback",
                         link.axis,
-                        f"no position feedback from {link.label} "
-                        f"for {sync_count - link.feedback_at} cycles",
+                        f"no position feedback from {link.label} for {sync_count - link.feedback_at} cycles",
                     )
         if consecutive_overruns >= self.overrun_limit:
             return Fault("overrun", None, f"{consecutive_overruns} consecutive cycles overran their deadline")

@@ -236,7 +236,9 @@ def run(
         # there is one. On disk the host may page that file out like any page cache (this machine's
         # DAMON does, its scheme "pageout" on physical memory): UML then stands still, its loop
         # 264-392 ms at rest, its drives' heartbeats 345 ms late; tmpfs without swap stays in RAM.
-        mem_dir = stack.enter_context(tempfile.TemporaryDirectory(prefix="cellgate-uml-", dir=_memory_dir(mem)))
+        mem_dir = stack.enter_context(
+            tempfile.TemporaryDirectory(prefix="cellgate-uml-", dir=_memory_dir(mem))
+        )
         uml_env = {**os.environ, "TMPDIR": mem_dir}
         proc = subprocess.Popen(
             boot,

@@ -67,7 +67,8 @@ class PdoLayout:
 
         def add(specs: tuple[PdoSpec, ...], after: tuple, counter: tuple) -> tuple[PdoSpec, ...]:
             return tuple(
-                replace(spec, objects=(*spec.objects, counter)) if after in spec.objects else spec for spec in specs
+                replace(spec, objects=(*spec.objects, counter)) if after in spec.objects else spec
+                for spec in specs
             )
 
         return replace(

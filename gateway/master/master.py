@@ -14,7 +14,8 @@ Lifecycle (like a ros2_control hardware interface):
   controlword goes out in the cyclic RPDO, the statusword comes back in the cyclic TPDO.
 - Per cycle, in the loop's thread: `write_targets(counts)`, `read()` shortly before the SYNC, then
   `sync()`. With a counted layout (gateway.master.layout) each SYNC carries its counter and each
-  target RPDO the counter of the SYNC after the newest one the master has seen. While the loop runs it owns reception (`take_reception()`): canopen's notifier thread is
+  target RPDO the counter of the SYNC after the newest one the master has seen. While the loop
+  runs it owns reception (`take_reception()`): canopen's notifier thread is
   stopped and `read()` dispatches every queued frame (TPDO feedback into `AxisLink`, heartbeats,
   EMCY, SDO replies for a command thread) through canopen's own listener. No receive thread then
   competes with the loop for the GIL, and every TPDO is dispatched before the next SYNC is counted,
@@ -499,7 +500,9 @@ class Master:
         link.target_pdo = link.target_var.pdo_parent
         link.target_offset = link.target_var.offset // 8
         counter = node.rpdo_pointers.get(0x2001)
-        link.counter_offset = counter.offset // 8 if counter is not None and counter.pdo_parent is link.target_pdo else None
+        link.counter_offset = (
+            counter.offset // 8 if counter is not None and counter.pdo_parent is link.target_pdo else None
+        )
         link.target_msg = can.Message(
             arbitration_id=link.target_pdo.cob_id, data=bytearray(link.target_pdo.data), is_extended_id=False
         )
