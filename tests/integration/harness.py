@@ -22,6 +22,10 @@ from tools import vcan
 
 REPO = Path(__file__).resolve().parents[2]
 CYCLE_MS = 8.0  # relaxed cycle inside UML: clock reads are trapped syscalls, one virtual CPU
+# The drives run SCHED_FIFO just below the gateway's loop (rt_priority 50), as real drives answer
+# within their cycle whatever the PC does. At normal priority they shared UML's one CPU with the
+# tests' client processes and fell 27 SYNCs behind, then silent for 51 cycles, mid-job.
+DRIVES_FIFO = 45
 UML_TIMEOUT_S = 1200.0
 
 
@@ -189,9 +193,10 @@ def daemon_process(cfg_path: Path, workdir: Path, ready_s: float = 120.0):
 class DrivesProcess:
     """A `cellgate drives` process on vcan0 (all configured axes), with its stdin runtime control."""
 
-    def __init__(self, args: list[str], log: Path, config: str | None = None, fifo: int = 0) -> None:
-        """fifo > 0: the process runs SCHED_FIFO at that priority, as real drives answer within their
-        cycle whatever the PC does."""
+    def __init__(
+        self, args: list[str], log: Path, config: str | None = None, fifo: int = DRIVES_FIFO
+    ) -> None:
+        """fifo > 0: the process runs SCHED_FIFO at that priority; 0: normal scheduling."""
         self.args, self.log, self.config, self.fifo = args, log, config, fifo
         self.proc: subprocess.Popen | None = None
         self.ready: dict = {}

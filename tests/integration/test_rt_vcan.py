@@ -60,8 +60,7 @@ def default_cell(tmp_path):
     }
     cfg_path = tmp_path / "cell.yaml"
     cfg_path.write_text(yaml.safe_dump(data))
-    # as deployed: real drives answer within their cycle, the loop runs SCHED_FIFO 50
-    drives = DrivesProcess([], log=tmp_path / "drives.err", config=str(cfg_path), fifo=45).start()
+    drives = DrivesProcess([], log=tmp_path / "drives.err", config=str(cfg_path)).start()
     try:
         with daemon_process(cfg_path, tmp_path) as daemon:
             yield cfg_path, daemon, tmp_path
