@@ -143,8 +143,8 @@ def master(vcan_config):
     for name, axis in vcan_config.axes.items():
         node = BaseNode402(axis.node_id, eds)
         # Inside UML one virtual CPU serves the drives, the master and candump: timer hiccups of
-        # 100-200 ms occur, so the library's sub-second state-machine timeouts are relaxed.
-        node.TIMEOUT_CHECK_TPDO = 1.0
+        # 100-1000 ms occur, so the library's sub-second state-machine timeouts are relaxed.
+        node.TIMEOUT_CHECK_TPDO = 3.0
         node.TIMEOUT_SWITCH_STATE_SINGLE = 5.0
         node.TIMEOUT_SWITCH_STATE_FINAL = 10.0
         node.TIMEOUT_RESET_FAULT = 1.0

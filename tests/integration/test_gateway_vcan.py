@@ -3,9 +3,10 @@
 `cellgate run` (the daemon) and `cellgate drives` talk SocketCAN on vcan0 at the harness's relaxed
 cycle; the tests command the daemon over Zenoh (the CLI and a client session) and check the bus
 from a `candump -L` capture. Timeouts are relaxed for UML's single virtual CPU (timer hiccups of
-100-600 ms occur there): heartbeat timeout 1 s, drives' SYNC loss after 50 periods, following-error
-windows ten times and vmax a third of the default cell's, with gateway.end_tolerance 0.05 so a job
-still completes only within half of the default cell's window of its planned end.
+100-1000 ms occur there): heartbeat timeout 1 s, feedback loss after 2 s, stall limit 1 s, drives'
+SYNC loss after 50 periods, following-error windows ten times and vmax a third of the default
+cell's, with gateway.end_tolerance 0.05 so a job still completes only within half of the default
+cell's window of its planned end.
 """
 
 from __future__ import annotations
@@ -50,11 +51,27 @@ def cell(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def shared_cell(tmp_path_factory):
-    """`cell`, one for the tests of a module that each leave it idle: starting the drives and the
-    daemon inside UML takes about 30 s (Python's imports through hostfs)."""
+def _module_cell(tmp_path_factory):
     with _running_cell(tmp_path_factory.mktemp("cell")) as running:
         yield running
+
+
+@pytest.fixture
+def shared_cell(_module_cell):
+    """`cell`, one for the tests of a module: starting the drives and the daemon inside UML takes
+    about 30 s (Python's imports through hostfs). Each test gets it IDLE: a test that failed and
+    left it in FAULT or PAUSED fails alone, and its rerun starts from IDLE."""
+    _to_idle(_module_cell[3])
+    return _module_cell
+
+
+def _to_idle(client) -> None:
+    state = client.next_status(timeout=10).state
+    if state == "FAULT":
+        state = client.command("reset")["state"]
+    if state != "IDLE":
+        client.command("abort")
+    _wait_status(client, lambda s: s.state == "IDLE", timeout=60)
 
 
 @contextlib.contextmanager
@@ -81,7 +98,10 @@ def _running_cell(tmp_path):
     data["gateway"] = {
         "record_dir": str(tmp_path / "runs"),
         "heartbeat_timeout_ms": HEARTBEAT_TIMEOUT_MS,
-        "feedback_loss_cycles": 50,
+        # UML stalls a process now and then for up to about 1 s (the loop: 950 ms, mid-job): these
+        # tests are about what the gateway does; what a late cycle does is test_rt_vcan.py's
+        "feedback_loss_cycles": 125,
+        "stall_limit_ms": 1000.0,
         "boot_timeout_s": 30.0,
         "sdo_timeout_s": 2.0,
         "enable_timeout_s": 3.0,
