@@ -24,6 +24,7 @@ import pytest
 
 from .harness import (
     CYCLE_MS,
+    DRIVES_FIFO,
     UML_TIMEOUT_S,
     Candump,
     DrivesProcess,
@@ -136,7 +137,15 @@ def master(vcan_config):
     from gateway.canbus import enlarge_receive_buffer
 
     net = canopen.Network()
-    net.connect(interface="socketcan", channel="vcan0")
+    # As the gateway's CAN threads: the master's receiving thread (canopen's notifier, started by
+    # connect, inherits its creator's policy) runs SCHED_FIFO above the drives. Under the normal
+    # scheduler, below the drives, it fell behind the bus and canopen's state changes timed out.
+    normal = os.sched_getparam(0)
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(DRIVES_FIFO + 5))
+    try:
+        net.connect(interface="socketcan", channel="vcan0")
+    finally:
+        os.sched_setscheduler(0, os.SCHED_OTHER, normal)
     enlarge_receive_buffer(net.bus)  # the test process may stall too: queue, do not drop
     eds = str(eds_path(vcan_config))
     net.axes = {}

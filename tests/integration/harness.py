@@ -160,8 +160,13 @@ class Candump:
             out.append(Frame(float(parts[0].strip("()")), int(ident, 16), bytes.fromhex(data)))
         return out
 
-    def cob_ids(self) -> set[int]:
-        return {f.can_id for f in self.frames()}
+    def cob_ids(self, expect: set[int] = frozenset(), timeout: float = 5.0) -> set[int]:
+        """The COB-IDs logged so far; waiting up to `timeout` s for `expect` among them (candump runs
+        under the normal scheduler, below the drives and the master, and may lag the bus)."""
+        deadline = time.monotonic() + timeout
+        while not expect <= (ids := {f.can_id for f in self.frames()}) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        return ids
 
 
 @contextlib.contextmanager

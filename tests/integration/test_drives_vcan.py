@@ -326,9 +326,9 @@ def test_candump_shows_every_service_cob_id(candump, start_drives, master):
     for node in nodes:
         node.state = "OPERATION ENABLED"
         drives.control(f"fault {node.id} 0x5000")
-    time.sleep(0.3)
-    ids = candump.cob_ids()
+    services = (0x180, 0x200, 0x580, 0x600, 0x700, 0x080)
+    ids = candump.cob_ids(expect={0x000, 0x080} | {base + n for n in NODES for base in services})
     for n in NODES:
-        for base in (0x180, 0x200, 0x580, 0x600, 0x700, 0x080):
+        for base in services:
             assert base + n in ids, f"COB-ID 0x{base + n:03X} missing from the candump log"
     assert 0x080 in ids and 0x000 in ids
