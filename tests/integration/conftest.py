@@ -29,6 +29,7 @@ from .harness import (
     Candump,
     DrivesProcess,
     summary_key,
+    try_fifo,
     uml_session_results,
     vcan_present,
 )
@@ -141,11 +142,12 @@ def master(vcan_config):
     # connect, inherits its creator's policy) runs SCHED_FIFO above the drives. Under the normal
     # scheduler, below the drives, it fell behind the bus and canopen's state changes timed out.
     normal = os.sched_getparam(0)
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(DRIVES_FIFO + 5))
+    realtime = try_fifo(DRIVES_FIFO + 5)
     try:
         net.connect(interface="socketcan", channel="vcan0")
     finally:
-        os.sched_setscheduler(0, os.SCHED_OTHER, normal)
+        if realtime:
+            os.sched_setscheduler(0, os.SCHED_OTHER, normal)
     enlarge_receive_buffer(net.bus)  # the test process may stall too: queue, do not drop
     eds = str(eds_path(vcan_config))
     net.axes = {}

@@ -29,6 +29,16 @@ DRIVES_FIFO = 45
 UML_TIMEOUT_S = 1200.0
 
 
+def try_fifo(priority: int) -> bool:
+    """Make the calling thread SCHED_FIFO at `priority` where permitted (root inside UML; on a host
+    with its own vcan0, perhaps not: then the tests run under the normal scheduler)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError:
+        return False
+    return True
+
+
 def vcan_present() -> bool:
     """A SocketCAN vcan0 exists here (inside the harness's UML, or a Linux host with CAN)."""
     return Path("/sys/class/net/vcan0").exists()
@@ -217,10 +227,6 @@ class DrivesProcess:
         }
         self._err = self.log.open("wb")
         fifo = self.fifo
-
-        def realtime() -> None:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
-
         self.proc = subprocess.Popen(
             cmd,
             cwd=REPO,
@@ -229,7 +235,7 @@ class DrivesProcess:
             stdout=subprocess.PIPE,
             stderr=self._err,
             text=True,
-            preexec_fn=realtime if fifo > 0 else None,
+            preexec_fn=(lambda: try_fifo(fifo)) if fifo > 0 else None,
         )
         threading.Thread(target=self._read, daemon=True).start()
         line = self._next_line(timeout)
