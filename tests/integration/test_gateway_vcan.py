@@ -98,7 +98,7 @@ def _running_cell(tmp_path):
     data["gateway"] = {
         "record_dir": str(tmp_path / "runs"),
         "heartbeat_timeout_ms": HEARTBEAT_TIMEOUT_MS,
-        # UML stalls a process now and then for up to about 1 s (the loop: 950 ms, mid-job): these
+        # UML stalls a process now and then for up to about 1 s (the loop: 544 ms, then 950 ms): these
         # tests are about what the gateway does; what a late cycle does is test_rt_vcan.py's
         "feedback_loss_cycles": 125,
         "stall_limit_ms": 1000.0,
