@@ -170,9 +170,9 @@ class Candump:
             out.append(Frame(float(parts[0].strip("()")), int(ident, 16), bytes.fromhex(data)))
         return out
 
-    def cob_ids(self, expect: set[int] = frozenset(), timeout: float = 5.0) -> set[int]:
+    def cob_ids(self, expect: set[int] = frozenset(), timeout: float = 30.0) -> set[int]:
         """The COB-IDs logged so far; waiting up to `timeout` s for `expect` among them (candump runs
-        under the normal scheduler, below the drives and the master, and may lag the bus)."""
+        under the normal scheduler, below the drives and the master, and may lag the bus by seconds)."""
         deadline = time.monotonic() + timeout
         while not expect <= (ids := {f.can_id for f in self.frames()}) and time.monotonic() < deadline:
             time.sleep(0.1)
