@@ -233,9 +233,9 @@ def run(
         for t in tails:
             t.start()
         # UML keeps its guest memory in a file under TMPDIR: our private directory, in tmpfs where
-        # there is one. On disk the host may page that file out like any page cache (this machine's
-        # DAMON does, its scheme "pageout" on physical memory): UML then stands still, its loop
-        # 264-392 ms at rest, its drives' heartbeats 345 ms late; tmpfs without swap stays in RAM.
+        # there is one, so the guest's RAM stays in the host's RAM and never waits on the disk. It
+        # was not the cause of UML's stalls here (264-392 ms at rest, the same with the file on disk
+        # or in /dev/shm): this machine's DAMON "pageout" scheme takes only unmapped page cache.
         mem_dir = stack.enter_context(
             tempfile.TemporaryDirectory(prefix="cellgate-uml-", dir=_memory_dir(mem))
         )
