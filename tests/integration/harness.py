@@ -179,6 +179,48 @@ class Candump:
         return ids
 
 
+class Cyclictest:
+    """cyclictest (rt-tests) beside a test, at the loop's period and SCHED_FIFO priority: what the
+    machine itself does to a thread like the loop's over the same seconds (`summary()` after stop)."""
+
+    HIST_US = 1_000_000  # latencies above 1 s count as histogram overflows; `max` stays exact
+
+    def __init__(self, path: Path, period_ms: float, priority: int) -> None:
+        self.path, self.period_ms, self.priority = path, period_ms, priority
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> Cyclictest:
+        cmd = ["cyclictest", "-q", "-m", "-t1", "-i", str(round(self.period_ms * 1000))]
+        cmd += ["-p", str(self.priority), "-h", str(self.HIST_US), f"--json={self.path}"]
+        with contextlib.suppress(FileNotFoundError):  # no rt-tests: summary() says so
+            self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        return self
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)  # it writes its JSON on the way out
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+    def summary(self, over_ms: tuple[float, ...]) -> str:
+        """One line: wake-ups, max latency, and how many were later than each of `over_ms`."""
+        try:
+            t = json.loads(self.path.read_text())["thread"]["0"]
+        except (OSError, ValueError, KeyError) as exc:
+            return f"cyclictest beside: no result ({exc})"
+        hist = {int(k): int(v) for k, v in t["histogram"].items()}
+        over = ", ".join(
+            f"{sum(n for us, n in hist.items() if us > ms * 1000)} later than {ms:g} ms" for ms in over_ms
+        )
+        return (
+            f"cyclictest beside (FIFO {self.priority}, {self.period_ms:g} ms): {t['cycles']} wake-ups, "
+            f"max {t['max'] / 1000:.1f} ms, {over}"
+        )
+
+
 @contextlib.contextmanager
 def daemon_process(cfg_path: Path, workdir: Path, ready_s: float = 120.0):
     """`cellgate run --config cfg_path`, ready (its stderr in workdir/daemon.err), as a Popen; at

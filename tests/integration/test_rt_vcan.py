@@ -6,6 +6,8 @@ default step tolerance (1.5 vmax): a drive faults with EMCY 0x8400 the first tim
 cycles of motion at once. In the stalled run, while the path streams, the daemon is stopped
 (SIGSTOP) for 1.5 and for 5 cycles; the kernel keeps sending SYNC meanwhile, so the RPDOs of those
 cycles straddle SYNCs, and the record must show the held cycles. Both must complete without a fault.
+cyclictest runs beside at the loop's period and priority, and a failure says what it saw: inside UML
+the guest itself holds such a thread for up to about 0.2 s.
 """
 
 from __future__ import annotations
@@ -26,11 +28,14 @@ import yaml
 from gateway.config import AXIS_NAMES, PROJECT_CONFIG_DIR, load_config
 from gateway.record import latest_record, read_record
 
-from .harness import REPO, DrivesProcess, daemon_process
+from .harness import REPO, Cyclictest, DrivesProcess, daemon_process
 
 pytestmark = pytest.mark.vcan
 JOB = ["nice", "-n", "10", sys.executable, "-m", "cellgate.main", "job", "start", "--wait", "--json"]
 """The operator's client, below the cell's real-time processes."""
+WINDOWS_MS = (8.0, 40.0, 250.0)
+"""One cycle; 40 ms (X at the default job's 54 mm/s crosses its 2 mm following-error window in
+37 ms); the default stall limit."""
 
 
 def _free_port() -> int:
@@ -60,11 +65,18 @@ def default_cell(tmp_path):
     }
     cfg_path = tmp_path / "cell.yaml"
     cfg_path.write_text(yaml.safe_dump(data))
+    machine = Cyclictest(tmp_path / "cyclictest.json", data["cycle_ms"], data["gateway"]["rt_priority"])
     drives = DrivesProcess([], log=tmp_path / "drives.err", config=str(cfg_path)).start()
+    machine.start()
     try:
-        with daemon_process(cfg_path, tmp_path) as daemon:
-            yield cfg_path, daemon, tmp_path
+        try:
+            with daemon_process(cfg_path, tmp_path) as daemon:
+                yield cfg_path, daemon, tmp_path, machine
+        except AssertionError as exc:  # the daemon did not come up: say what the machine did meanwhile
+            machine.stop()
+            raise AssertionError(f"{exc}\n{machine.summary(WINDOWS_MS)}") from None
     finally:
+        machine.stop()
         drives.stop()
 
 
@@ -75,10 +87,11 @@ def _stall(pid: int, seconds: float) -> None:
 
 
 AS_IS = pytest.mark.xfail(
-    reason="issue 11, open: inside UML 10 of 18 attempts passed; the others: a drive's feedback lost at "
-    "rest as the client process starts, a drive process falling behind the SYNCs (its TPDOs one more SYNC "
-    "late every other cycle, X 2.5 mm off after 3 cycles), or UML's 40 ms bursts holding the targets "
-    "(then the swing of the stalled run below)",
+    reason="issue 11, blocked by the guest: inside UML 10 of 18 attempts passed before 2026-12-17, 0 of 12 "
+    "that day; cyclictest beside, at the loop's FIFO 50 and 8 ms, saw wake-ups up to 87-180 ms late and "
+    "14-68 of them later than 40 ms per run (X crosses its 2 mm window in 37 ms at the job's speed); the "
+    "faults: a drive's heartbeat lost for 302-424 ms at rest, B1's following error or 0x8611 in the job, "
+    "the client 46 s to 60 s and more from its start to its command",
     strict=False,
 )
 STALLED = pytest.mark.xfail(
@@ -101,7 +114,7 @@ STALLED = pytest.mark.xfail(
 def test_default_job_completes_at_8ms(default_cell, stall_cycles):
     """As deployed; and with the daemon stopped for 1.5 and for 5 cycles on the path, 25 and 30 s
     after the client started (every axis moving), the kernel's SYNC going on."""
-    cfg_path, daemon, tmp = default_cell
+    cfg_path, daemon, tmp, machine = default_cell
     cfg = load_config(cfg_path)
 
     def stalls() -> None:
@@ -119,8 +132,11 @@ def test_default_job_completes_at_8ms(default_cell, stall_cycles):
         timeout=400,
     )
     staller.join()
+    machine.stop()
+    beside = machine.summary(WINDOWS_MS)
+    print(beside)
     log = (tmp / "daemon.err").read_text()[-3000:] + (tmp / "drives.err").read_text()[-1500:]
-    assert out.returncode == 0, out.stdout + out.stderr + log
+    assert out.returncode == 0, out.stdout + out.stderr + log + "\n" + beside
     assert json.loads(out.stdout)["final"]["state"] == "completed"
 
     time.sleep(1.0)  # the record's writer flushes every 0.2 s
