@@ -81,6 +81,7 @@ class PoseMeter:
     ):
         self.camera = camera
         self.target = target
+        self.targets = target.nested()  # the whole target first, then its inner ones (near range)
         self.blur_px = blur_px  # starting value of the pixel fit's blur (it fits its own)
         self.last_blur: float | None = None
         self.n_angles = n_angles
@@ -119,13 +120,15 @@ class PoseMeter:
             **extra,
         )
 
-    def _fit_pixels(self, img: np.ndarray, plane: PlanePose, iterations: int) -> PixelFit | None:
+    def _fit_pixels(
+        self, img: np.ndarray, plane: PlanePose, target: RingTarget, iterations: int
+    ) -> PixelFit | None:
         # Start from the blur the last fit measured (the optics change slowly), less the pixel's area.
         blur = (
             self.blur_px if self.last_blur is None else float(np.sqrt(max(self.last_blur**2 - 1 / 12, 0.0)))
         )
         try:
-            fit = fit_pixels(img, plane, self.target, self.camera, blur, iterations)
+            fit = fit_pixels(img, plane, target, self.camera, blur, iterations)
         except (ValueError, np.linalg.LinAlgError):
             return None
         if iterations and fit.converged:
@@ -138,10 +141,10 @@ class PoseMeter:
         jump_deg = float(np.degrees(np.arccos(np.clip(a.n @ b.n, -1, 1))))
         return jump_px, jump_deg
 
-    def _pixel_stage(self, img, start: PlanePose, anchor: PlanePose, max_px: float, iterations: int):
+    def _pixel_stage(self, img, start: PlanePose, anchor: PlanePose, target, max_px: float, iterations: int):
         """The pixel fit from `start`, or None when it fails, sets too many pixels aside, or moves the
         centre's image more than `max_px` from `anchor` (the tilt is the fit's to decide)."""
-        fit = self._fit_pixels(img, start, iterations)
+        fit = self._fit_pixels(img, start, target, iterations)
         if fit is None or not np.all(np.isfinite(fit.cov)) or fit.outliers > MAX_PIXEL_OUTLIERS:
             return None
         return fit if self._moved(fit.plane, anchor)[0] <= max_px else None
@@ -171,9 +174,13 @@ class PoseMeter:
             return "image is empty (no contrast)"
         return None
 
-    def _plate_inside(self, plane: PlanePose) -> bool:
+    def _target_at(self, plane: PlanePose) -> RingTarget | None:
+        """The largest of the nested targets whose outer ring is in the image at this pose."""
+        return next((t for t in self.targets if self._rings_inside(plane, t)), None)
+
+    def _rings_inside(self, plane: PlanePose, target: RingTarget) -> bool:
         phi = np.linspace(0, 2 * np.pi, 64, endpoint=False)
-        uv = self.camera.project(plane.points(np.full_like(phi, self.target.edges[-1]), phi))
+        uv = self.camera.project(plane.points(np.full_like(phi, target.edges[-1]), phi))
         m = 3.0
         return bool(
             np.all((uv[:, 0] > m) & (uv[:, 1] > m))
@@ -194,9 +201,18 @@ class PoseMeter:
             return invalid(str(exc), ellipse=1e3 * (time.perf_counter() - t0))
         t1 = time.perf_counter()
         timing = {"ellipse": 1e3 * (t1 - t0)}
-        if not self._plate_inside(est.plane):
+        target = self._target_at(est.plane)
+        if target is None:
             self.last = None
             return invalid("target cut off by the image border", **timing)
+        if target is not self.target:  # near range: stage 1 again on the rings inside the image
+            try:
+                est = estimate(img, target, self.camera)
+            except TargetNotFound as exc:
+                self.last = None
+                return invalid(f"{exc} (inner {len(target.edges)} ring edges)", **timing)
+            t1 = time.perf_counter()
+            timing["ellipse"] = 1e3 * (t1 - t0)
         if est.visible_fraction < MIN_VISIBLE:
             self.last = None
             return invalid(
@@ -206,6 +222,7 @@ class PoseMeter:
             self.last = None
             return invalid(f"ring edges do not fit ellipses (RMS {est.residual_px:.2f} px)", **timing)
         details = {
+            "target_edges": len(target.edges),
             "edges_used": len(est.edges),
             "visible_fraction": round(est.visible_fraction, 4),
             "ellipse_centre_uncorrected_px": [float(v) for v in est.naive_centre_px],
@@ -214,7 +231,7 @@ class PoseMeter:
         if not refine_stage:
             self.last = est.plane
             return stage1
-        lr = refine(img, est.plane, self.target, self.camera, n_angles=self.n_angles)
+        lr = refine(img, est.plane, target, self.camera, n_angles=self.n_angles)
         t2 = time.perf_counter()
         timing["lowrank"] = 1e3 * (t2 - t1)
         details |= {"iterations": lr.iterations, "sparse_fraction": round(lr.sparse_fraction, 4)}
@@ -230,7 +247,8 @@ class PoseMeter:
         # ellipse pose when the two disagree (near head-on the conic normal can be degrees off, and
         # the low-rank step that fixes it is then refused as a jump); the lower residual wins.
         starts = [lr.plane] if lr_ok else [est.plane, lr.plane]
-        fits = [f for f in (self._pixel_stage(img, p, est.plane, MAX_REFINE_JUMP_PX, 6) for p in starts) if f]
+        tries = (self._pixel_stage(img, p, est.plane, target, MAX_REFINE_JUMP_PX, 6) for p in starts)
+        fits = [f for f in tries if f]
         fit = min(fits, key=lambda f: f.noise) if fits else None
         timing["pixels"] = 1e3 * (time.perf_counter() - t2)
         details |= self._pixel_details(fit)
@@ -243,7 +261,7 @@ class PoseMeter:
             return stage1
         if fit is None:
             # The pose stays the low-rank one; its sigma comes from the pixels at that pose.
-            fit = self._fit_pixels(img, lr.plane, 0)
+            fit = self._fit_pixels(img, lr.plane, target, 0)
             plane = lr.plane
         else:
             plane = fit.plane
@@ -255,6 +273,7 @@ class PoseMeter:
         if self.last is None:
             return self.measure(img)
         t0 = time.perf_counter()
+        lr, target = None, None
         why = self.check_image(img, contrast=False)  # an empty frame fails the match residual
         if why:
             return invalid(why)
@@ -264,7 +283,9 @@ class PoseMeter:
             start = self.last
             if self.velocity is not None:
                 start = PlanePose(start.X0 + self.velocity, start.n, start.e1, start.e2)
-            lr = track(img, start, self.target, self.camera, n_angles=self.track_angles)
+            target = self._target_at(start)
+            if target is not None:
+                lr = track(img, start, target, self.camera, n_angles=self.track_angles)
         except ValueError:
             lr = None
         dt = 1e3 * (time.perf_counter() - t0)
@@ -272,7 +293,7 @@ class PoseMeter:
             lr is None
             or lr.rank_residual > MAX_RANK_RESIDUAL
             or lr.sparse_fraction > MAX_SPARSE
-            or not self._plate_inside(lr.plane)
+            or not self._rings_inside(lr.plane, target)
         ):
             previous = self.last
             result = self.measure(img)
@@ -281,10 +302,10 @@ class PoseMeter:
                 self.velocity = result.plane.X0 - previous.X0
             return result
         t1 = time.perf_counter()
-        fit = self._pixel_stage(img, lr.plane, lr.plane, MAX_TRACK_PIXEL_JUMP_PX, 3)
+        fit = self._pixel_stage(img, lr.plane, lr.plane, target, MAX_TRACK_PIXEL_JUMP_PX, 3)
         plane = lr.plane if fit is None else fit.plane
         if fit is None:
-            fit = self._fit_pixels(img, lr.plane, 0)
+            fit = self._fit_pixels(img, lr.plane, target, 0)
         self.velocity = plane.X0 - self.last.X0
         self.last = plane
         return self._result(
@@ -293,6 +314,10 @@ class PoseMeter:
             lr.rank_residual,
             fit,
             timing_ms={"track": dt, "pixels": 1e3 * (time.perf_counter() - t1)},
-            details={"iterations": lr.iterations, "sparse_fraction": round(lr.sparse_fraction, 4)}
+            details={
+                "target_edges": len(target.edges),
+                "iterations": lr.iterations,
+                "sparse_fraction": round(lr.sparse_fraction, 4),
+            }
             | self._pixel_details(fit),
         )

@@ -38,6 +38,15 @@ class RingTarget:
     def plate_mm(self) -> float:
         return PLATE_FACTOR * self.edges_mm[-1]
 
+    def nested(self) -> tuple[RingTarget, ...]:
+        """This target and the inner targets it holds, largest first: each prefix of an odd count
+        (at least 3) of its edges whose white band outside reaches its own plate (PLATE_FACTOR times
+        its last edge) reads in an image as a whole target. At near range, where the outer rings
+        leave the image, the largest whose rings are all in it is measured."""
+        e = self.edges_mm
+        inner = [RingTarget(e[:n]) for n in range(len(e) - 2, 2, -2) if e[n] >= PLATE_FACTOR * e[n - 1]]
+        return (self, *inner)
+
     def dark_inside(self, k: int) -> bool:
         """True when the band just inside edge k (0-based) is black (k even: bands 1, 3, ...)."""
         return k % 2 == 0
