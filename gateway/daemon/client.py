@@ -12,7 +12,10 @@ from gateway.config import CellConfig
 from gateway.errors import CellgateError
 from gateway.messaging import KeySpace, MessageError, decode, open_session
 from gateway.messaging.gateway import CommandReply, GatewayStatus
-from gateway.messaging.session import HubUnreachable
+from gateway.messaging.session import HubUnreachable, hub_listening, why_not_connected
+
+ROUTE_RETRY_S = 0.1
+"""Pause before a command whose query found no route is sent again (see DaemonClient.command)."""
 
 
 class DaemonError(CellgateError, ValueError):
@@ -49,16 +52,28 @@ class DaemonClient:
         self._seq += 1
         request = {"stamp": time.time(), "seq": self._seq, "request_id": request_id or uuid.uuid4().hex}
         payload = json.dumps({**request, **args}, allow_nan=False)
-        replies = self.session.get(self.keys.gateway_cmd(verb), payload=payload, timeout=timeout)
-        for reply in replies:
-            sample = reply.ok if reply.ok is not None else reply.err
-            try:
-                answer = decode(CommandReply, sample.payload.to_bytes())
-            except MessageError as exc:
-                raise DaemonError(f"{verb}: unreadable reply from the daemon: {exc}") from exc
-            if not answer.ok:
-                raise DaemonError(f"{verb}: {answer.error}")
-            return answer.result or {}
+        deadline = time.monotonic() + timeout
+        while True:
+            remaining = max(deadline - time.monotonic(), 0.01)
+            replies = self.session.get(self.keys.gateway_cmd(verb), payload=payload, timeout=remaining)
+            for reply in replies:
+                sample = reply.ok if reply.ok is not None else reply.err
+                try:
+                    answer = decode(CommandReply, sample.payload.to_bytes())
+                except MessageError as exc:
+                    raise DaemonError(f"{verb}: unreadable reply from the daemon: {exc}") from exc
+                if not answer.ok:
+                    raise DaemonError(f"{verb}: {answer.error}")
+                return answer.result or {}
+            # No reply long before the timeout: the query found no route yet. A peer session opens
+            # after at most Zenoh's scouting delay (500 ms) whether or not the daemon's declarations
+            # have come in, and a query sent before they do ends at once, unheard (a loaded machine,
+            # a daemon busy for a moment). Ask again; the request id makes a repeat run only once.
+            if time.monotonic() + ROUTE_RETRY_S >= deadline:
+                break
+            if not hub_listening(self.cfg):
+                raise DaemonError(f"{verb}: {why_not_connected(self.cfg)}")
+            time.sleep(ROUTE_RETRY_S)
         raise DaemonError(
             f"{verb}: no answer from the gateway daemon of cell {self.cfg.cell_id} at "
             f"{self.cfg.zenoh.endpoint} within {timeout:g} s (is `cellgate run` running?)"

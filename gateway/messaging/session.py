@@ -134,13 +134,21 @@ def open_session(cfg: CellConfig, hub: bool = False):
         raise HubUnreachable(why_not_connected(cfg)) from None
 
 
-def why_not_connected(cfg: CellConfig) -> str:
-    """One line on why a session could not join the hub: nothing listens, or the hub refused us."""
+def hub_listening(cfg: CellConfig) -> bool:
+    """Whether anything accepts a TCP connection at the cell's Zenoh endpoint."""
     endpoint = cfg.zenoh.endpoint
     port = int(endpoint.rsplit(":", 1)[1])
     try:
         socket.create_connection((endpoint_host(endpoint), port), timeout=1.0).close()
     except OSError:
+        return False
+    return True
+
+
+def why_not_connected(cfg: CellConfig) -> str:
+    """One line on why a session could not join the hub: nothing listens, or the hub refused us."""
+    endpoint = cfg.zenoh.endpoint
+    if not hub_listening(cfg):
         return f"no gateway daemon listening at {endpoint} (is `cellgate run` running?)"
     creds = credentials_of(cfg)
     user = f"user {creds[0]!r}" if creds else "no user (zenoh.credentials_file is not set)"
