@@ -35,7 +35,7 @@ camera:
   blur_px: 1.0                # expected optical blur sigma, px (the pose fit measures its own)
 
 target:
-  ring_edges_mm: [15.0, 30.0, 45.0, 60.0, 75.0]   # black centre disc ... black outer ring
+  ring_edges_mm: [15.0, 30.0, 45.0, 75.0, 105.0, 135.0, 165.0]   # black centre disc ... black outer ring; plate 396 mm
 
 laser:
   range_mm: [80.0, 160.0]

@@ -120,15 +120,15 @@ class PoseMeter:
             **extra,
         )
 
-    def _fit_pixels(
-        self, img: np.ndarray, plane: PlanePose, target: RingTarget, iterations: int
-    ) -> PixelFit | None:
+    def _fit_pixels(self, img: np.ndarray, plane: PlanePose, iterations: int) -> PixelFit | None:
+        # Every ring's pixels that are in the image, also at near range where stages 1 and 2 use
+        # an inner target: partial outer rings still carry most of the tilt information.
         # Start from the blur the last fit measured (the optics change slowly), less the pixel's area.
         blur = (
             self.blur_px if self.last_blur is None else float(np.sqrt(max(self.last_blur**2 - 1 / 12, 0.0)))
         )
         try:
-            fit = fit_pixels(img, plane, target, self.camera, blur, iterations)
+            fit = fit_pixels(img, plane, self.target, self.camera, blur, iterations)
         except (ValueError, np.linalg.LinAlgError):
             return None
         if iterations and fit.converged:
@@ -141,10 +141,10 @@ class PoseMeter:
         jump_deg = float(np.degrees(np.arccos(np.clip(a.n @ b.n, -1, 1))))
         return jump_px, jump_deg
 
-    def _pixel_stage(self, img, start: PlanePose, anchor: PlanePose, target, max_px: float, iterations: int):
+    def _pixel_stage(self, img, start: PlanePose, anchor: PlanePose, max_px: float, iterations: int):
         """The pixel fit from `start`, or None when it fails, sets too many pixels aside, or moves the
         centre's image more than `max_px` from `anchor` (the tilt is the fit's to decide)."""
-        fit = self._fit_pixels(img, start, target, iterations)
+        fit = self._fit_pixels(img, start, iterations)
         if fit is None or not np.all(np.isfinite(fit.cov)) or fit.outliers > MAX_PIXEL_OUTLIERS:
             return None
         return fit if self._moved(fit.plane, anchor)[0] <= max_px else None
@@ -247,7 +247,7 @@ class PoseMeter:
         # ellipse pose when the two disagree (near head-on the conic normal can be degrees off, and
         # the low-rank step that fixes it is then refused as a jump); the lower residual wins.
         starts = [lr.plane] if lr_ok else [est.plane, lr.plane]
-        tries = (self._pixel_stage(img, p, est.plane, target, MAX_REFINE_JUMP_PX, 6) for p in starts)
+        tries = (self._pixel_stage(img, p, est.plane, MAX_REFINE_JUMP_PX, 6) for p in starts)
         fits = [f for f in tries if f]
         fit = min(fits, key=lambda f: f.noise) if fits else None
         timing["pixels"] = 1e3 * (time.perf_counter() - t2)
@@ -261,7 +261,7 @@ class PoseMeter:
             return stage1
         if fit is None:
             # The pose stays the low-rank one; its sigma comes from the pixels at that pose.
-            fit = self._fit_pixels(img, lr.plane, target, 0)
+            fit = self._fit_pixels(img, lr.plane, 0)
             plane = lr.plane
         else:
             plane = fit.plane
@@ -302,10 +302,10 @@ class PoseMeter:
                 self.velocity = result.plane.X0 - previous.X0
             return result
         t1 = time.perf_counter()
-        fit = self._pixel_stage(img, lr.plane, lr.plane, target, MAX_TRACK_PIXEL_JUMP_PX, 3)
+        fit = self._pixel_stage(img, lr.plane, lr.plane, MAX_TRACK_PIXEL_JUMP_PX, 3)
         plane = lr.plane if fit is None else fit.plane
         if fit is None:
-            fit = self._fit_pixels(img, lr.plane, target, 0)
+            fit = self._fit_pixels(img, lr.plane, 0)
         self.velocity = plane.X0 - self.last.X0
         self.last = plane
         return self._result(

@@ -116,7 +116,7 @@ def test_occlusion_and_clutter_tolerated(cfg, meter):
             # beyond the image's edge but for its two inner ring edges (at y = 300 mm its inner
             # three are in the image, and the pose is measured on them)
             lambda cfg: render_frame(cfg, [3000.0, 330.0, 0.0, 0, 0, 0], np.random.default_rng(0)),
-            "only 2 of 5 ring edges found",
+            "only 2 of 7 ring edges found (need 3)",
         ),
         (
             lambda cfg: render_frame(

@@ -255,8 +255,8 @@ def cramer_rao(cfg, meter: PoseMeter, d: float, tilt: float = 1.5) -> dict:
     """Noise floor at range d: the Cramer-Rao bound of an unbiased estimator, from the Fisher
     information J^T J / sigma^2 of the noise-free rendered image (the renderer's derivatives, by
     central differences) in (x, y, z, pitch, yaw), at the configured noise and blur, known light,
-    a tilt of `tilt` deg (the RMS tilt of the bench's poses). Only pixels inside the outer ring's
-    band count: the plate's rim borders on the scene, which no estimator can trust. Rendered in a
+    a tilt of `tilt` deg (the RMS tilt of the bench's poses). Only pixels of the sensor inside the
+    outer ring's band count: the plate's rim borders on the scene, which no estimator can trust. Rendered in a
     crop around the target (same pixels, shifted principal point) to keep it quick."""
     cam, tgt = meter.camera, meter.target
     sigma, blur = cfg.camera.noise_grey, cfg.camera.blur_px
@@ -265,7 +265,11 @@ def cramer_rao(cfg, meter: PoseMeter, d: float, tilt: float = 1.5) -> dict:
     crop = Camera(cam.fx, cam.fy, half + 0.5, half + 0.5, 2 * half + 2, 2 * half + 2, cam.distance_mm)
     v, u = np.mgrid[0 : crop.height, 0 : crop.width].astype(float)
     rho = _radius(plane_of(pose, crop), _rays(crop, u, v))
-    used = (rho < 0.5 * (tgt.edges[-1] + tgt.plate_mm)).ravel()
+    # ... and only the sensor's own pixels (at near range the outer rings leave it)
+    on_sensor = (np.abs(u - crop.cx + cam.cx - (cam.width - 1) / 2) <= (cam.width - 1) / 2) & (
+        np.abs(v - crop.cy + cam.cy - (cam.height - 1) / 2) <= (cam.height - 1) / 2
+    )
+    used = ((rho < 0.5 * (tgt.edges[-1] + tgt.plate_mm)) & on_sensor).ravel()
     fx = Effects(noise=0, blur=blur, supersample=16 if d >= 1500 else 8)  # 8: quick at near range
     cols = []
     # Steps that move the outer ring by about half a pixel: the supersampled coverage of a smaller
