@@ -211,6 +211,9 @@ class PoseMeter:
             except TargetNotFound as exc:
                 self.last = None
                 return invalid(f"{exc} (inner {len(target.edges)} ring edges)", **timing)
+            if not self._rings_inside(est.plane, target):
+                self.last = None
+                return invalid("target cut off by the image border", **timing)
             t1 = time.perf_counter()
             timing["ellipse"] = 1e3 * (t1 - t0)
         if est.visible_fraction < MIN_VISIBLE:

@@ -56,7 +56,9 @@ class TargetConfig(Section):
     ring_edges_mm: Annotated[list[PositiveFloat], Field(min_length=1)] = Field(
         description="Increasing radii (mm), an odd number, where the rings change colour: the band "
         "r(k-1)..r(k) "
-        "(r0 = 0) is black for odd k, white for even k; the plate is white to 1.2 * r_last."
+        "(r0 = 0) is black for odd k, white for even k; the plate is white to 1.2 * r_last. At near "
+        "range an inner odd count of edges (at least 3) whose white band reaches 1.2 times its last "
+        "edge is measured when the outer rings leave the image."
     )
 
     @field_validator("ring_edges_mm")

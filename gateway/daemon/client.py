@@ -12,7 +12,7 @@ from gateway.config import CellConfig
 from gateway.errors import CellgateError
 from gateway.messaging import KeySpace, MessageError, decode, open_session
 from gateway.messaging.gateway import CommandReply, GatewayStatus
-from gateway.messaging.session import HubUnreachable, hub_listening, why_not_connected
+from gateway.messaging.session import HubUnreachable, hub_listening, why_not_connected, zenoh_config
 
 ROUTE_RETRY_S = 0.1
 """Pause before a command whose query found no route is sent again (see DaemonClient.command)."""
@@ -32,6 +32,9 @@ class DaemonClient:
             self.session = open_session(cfg)
         except HubUnreachable as exc:
             raise DaemonError(str(exc)) from None
+        # A client-mode session goes through the hub, which knows the daemon's routes: a query it
+        # ends unanswered was refused (access control) or has no daemon, and is not asked again.
+        self.peer = json.loads(zenoh_config(cfg).get_json("mode")) == "peer"
         self._seq = 0
 
     def __enter__(self) -> DaemonClient:
@@ -69,9 +72,14 @@ class DaemonClient:
             # after at most Zenoh's scouting delay (500 ms) whether or not the daemon's declarations
             # have come in, and a query sent before they do ends at once, unheard (a loaded machine,
             # a daemon busy for a moment). Ask again; the request id makes a repeat run only once.
+            if not self.peer and time.monotonic() + ROUTE_RETRY_S < deadline:
+                raise DaemonError(
+                    f"{verb}: the hub at {self.cfg.zenoh.endpoint} ended the query unanswered: this "
+                    "user may not command the cell, or no daemon serves it"
+                )
             if time.monotonic() + ROUTE_RETRY_S >= deadline:
                 break
-            if not hub_listening(self.cfg):
+            if not hub_listening(self.cfg, timeout=min(1.0, max(deadline - time.monotonic(), 0.01))):
                 raise DaemonError(f"{verb}: {why_not_connected(self.cfg)}")
             time.sleep(ROUTE_RETRY_S)
         raise DaemonError(

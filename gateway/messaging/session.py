@@ -134,12 +134,15 @@ def open_session(cfg: CellConfig, hub: bool = False):
         raise HubUnreachable(why_not_connected(cfg)) from None
 
 
-def hub_listening(cfg: CellConfig) -> bool:
-    """Whether anything accepts a TCP connection at the cell's Zenoh endpoint."""
+def hub_listening(cfg: CellConfig, timeout: float = 1.0) -> bool:
+    """Whether anything accepts a TCP connection at the cell's Zenoh endpoint (True for an endpoint
+    that is not TCP-based: there is nothing to try)."""
     endpoint = cfg.zenoh.endpoint
+    if not endpoint.startswith(("tcp/", "tls/")):
+        return True
     port = int(endpoint.rsplit(":", 1)[1])
     try:
-        socket.create_connection((endpoint_host(endpoint), port), timeout=1.0).close()
+        socket.create_connection((endpoint_host(endpoint), port), timeout=timeout).close()
     except OSError:
         return False
     return True

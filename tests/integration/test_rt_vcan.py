@@ -91,7 +91,8 @@ AS_IS = pytest.mark.xfail(
     "that day; cyclictest beside, at the loop's FIFO 50 and 8 ms, saw wake-ups up to 87-180 ms late and "
     "14-68 of them later than 40 ms per run (X crosses its 2 mm window in 37 ms at the job's speed); "
     "the faults: a drive's heartbeat lost for 302-424 ms at rest, B1's or B2's following error or 0x8611 "
-    "in the job, the loop stalled 264 ms; and the client's command not reaching the daemon",
+    "in the job, the loop stalled 264 ms; and the client's command not reaching the daemon (a query "
+    "sent before its route was known; the client now asks again)",
     strict=False,
 )
 STALLED = pytest.mark.xfail(

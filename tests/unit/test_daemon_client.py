@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from gateway.config import load_config
+from gateway.config import PROJECT_CONFIG_DIR, load_config
 from gateway.daemon.client import DaemonClient, DaemonError
 from gateway.messaging import KeySpace, encode, open_session
 from gateway.messaging.gateway import CommandReply
@@ -55,3 +55,35 @@ def test_no_daemon_listening_is_said_at_once():
         with pytest.raises(DaemonError, match=f"status: no gateway daemon listening at {cfg.zenoh.endpoint}"):
             client.command("status", timeout=20.0)
         assert time.monotonic() - t0 < 5.0
+
+
+def test_through_the_secure_hub_a_role_that_may_not_command_is_told_at_once(tmp_path):
+    """In client mode the hub knows the daemon's routes: a query it ends unanswered was refused by
+    its access control, and the client says so at once instead of asking again for a minute."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    base = load_config(PROJECT_CONFIG_DIR / "cell-secure.yaml", overrides={"zenoh": {"endpoint": endpoint}})
+    hub = open_session(base, hub=True)
+
+    def answer(query) -> None:
+        reply = CommandReply(stamp=time.time(), seq=1, verb="status", ok=True, result={"n": 1})
+        query.reply(query.key_expr, encode(reply))
+
+    hub.declare_queryable(KeySpace(base.cell_id).gateway_cmd("status"), answer)
+    users = {"operator": "change-me-operator", "monitor": "change-me-monitor"}
+    try:
+        for user, password in users.items():
+            (tmp_path / user).write_text(f"{user}:{password}\n")
+            cfg = load_config(
+                PROJECT_CONFIG_DIR / "cell-secure.yaml",
+                overrides={"zenoh": {"endpoint": endpoint, "credentials_file": str(tmp_path / user)}},
+            )
+            with DaemonClient(cfg) as client:
+                if user == "operator":
+                    assert client.command("status", timeout=20.0) == {"n": 1}
+                    continue
+                t0 = time.monotonic()
+                with pytest.raises(DaemonError, match="this user may not command the cell"):
+                    client.command("status", timeout=20.0)
+                assert time.monotonic() - t0 < 5.0
+    finally:
+        hub.close()

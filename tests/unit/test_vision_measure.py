@@ -178,20 +178,18 @@ def test_fast_lateral_motion_recovers_by_full_solve_then_prediction(cfg):
 
 
 def test_near_range_measures_the_inner_rings_that_are_in_the_image(cfg):
-    """At 0.5 m the outer rings of a wide target leave the image: the pose comes from the largest
-    inner target whose rings are all in it, full solve and tracking alike."""
-    from gateway.config import load_config
-
-    wide = load_config(overrides={"target": {"ring_edges_mm": [15.0, 30.0, 45.0, 75.0, 105.0, 135.0, 165.0]}})
-    meter = PoseMeter.from_config(wide)
+    """At 0.5 m the shipped target's outer rings (135, 165 mm) leave the image: stages 1 and 2 run
+    on the largest inner target whose rings are all in it, full solve and tracking alike."""
+    assert cfg.target.ring_edges_mm == [15.0, 30.0, 45.0, 75.0, 105.0, 135.0, 165.0]
+    meter = PoseMeter.from_config(cfg)
     rng = np.random.default_rng(3)
     pose = [3500.0, 10.0, -5.0, 0.0, 1.5, -1.0]
-    r = meter.measure(render_frame(wide, pose, rng, Effects(noise=2.0, blur=1.0)))
+    r = meter.measure(render_frame(cfg, pose, rng, Effects(noise=2.0, blur=1.0)))
     err = errors(r, pose)
     assert r.details["target_edges"] == 5, r.details
     assert err["lateral_mm"] < 0.01 and err["depth_mm"] < 0.02 and err["tilt_deg"] < 0.01, err
     pose = np.add(pose, [1.0, 0.05, 0.0, 0.0, 0.01, 0.0])
-    t = meter.track(render_frame(wide, pose, rng, Effects(noise=2.0, blur=1.0)))
+    t = meter.track(render_frame(cfg, pose, rng, Effects(noise=2.0, blur=1.0)))
     assert t.stage == "track" and t.details["target_edges"] == 5, t.details
     err = errors(t, pose)
     assert err["lateral_mm"] < 0.01 and err["tilt_deg"] < 0.01, err
