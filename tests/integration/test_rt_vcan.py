@@ -87,7 +87,7 @@ def _stall(pid: int, seconds: float) -> None:
 
 
 AS_IS = pytest.mark.xfail(
-    reason="issue 11, blocked by the guest: inside UML 10 of 18 attempts passed before 2026-12-17, 0 of 13 "
+    reason="issue 11, open: inside UML 10 of 18 attempts passed before 2026-12-17, 0 of 13 "
     "that day; cyclictest beside, at the loop's FIFO 50 and 8 ms, saw wake-ups up to 87-180 ms late and "
     "14-68 of them later than 40 ms per run (X crosses its 2 mm window in 37 ms at the job's speed); "
     "the faults: a drive's heartbeat lost for 302-424 ms at rest, B1's or B2's following error or 0x8611 "
