@@ -12,7 +12,7 @@ from gateway.config import CellConfig
 from gateway.errors import CellgateError
 from gateway.messaging import KeySpace, MessageError, decode, open_session
 from gateway.messaging.gateway import CommandReply, GatewayStatus
-from gateway.messaging.session import HubUnreachable, hub_listening, why_not_connected, zenoh_config
+from gateway.messaging.session import HubUnreachable, hub_listening, not_listening, zenoh_config
 
 ROUTE_RETRY_S = 0.1
 """Pause before a command whose query found no route is sent again (see DaemonClient.command)."""
@@ -72,15 +72,15 @@ class DaemonClient:
             # after at most Zenoh's scouting delay (500 ms) whether or not the daemon's declarations
             # have come in, and a query sent before they do ends at once, unheard (a loaded machine,
             # a daemon busy for a moment). Ask again; the request id makes a repeat run only once.
-            if not self.peer and time.monotonic() + ROUTE_RETRY_S < deadline:
+            if time.monotonic() + ROUTE_RETRY_S >= deadline:
+                break
+            if not self.peer:
                 raise DaemonError(
                     f"{verb}: the hub at {self.cfg.zenoh.endpoint} ended the query unanswered: this "
                     "user may not command the cell, or no daemon serves it"
                 )
-            if time.monotonic() + ROUTE_RETRY_S >= deadline:
-                break
             if not hub_listening(self.cfg, timeout=min(1.0, max(deadline - time.monotonic(), 0.01))):
-                raise DaemonError(f"{verb}: {why_not_connected(self.cfg)}")
+                raise DaemonError(f"{verb}: {not_listening(self.cfg)}")
             time.sleep(ROUTE_RETRY_S)
         raise DaemonError(
             f"{verb}: no answer from the gateway daemon of cell {self.cfg.cell_id} at "

@@ -148,11 +148,15 @@ def hub_listening(cfg: CellConfig, timeout: float = 1.0) -> bool:
     return True
 
 
+def not_listening(cfg: CellConfig) -> str:
+    return f"no gateway daemon listening at {cfg.zenoh.endpoint} (is `cellgate run` running?)"
+
+
 def why_not_connected(cfg: CellConfig) -> str:
     """One line on why a session could not join the hub: nothing listens, or the hub refused us."""
     endpoint = cfg.zenoh.endpoint
     if not hub_listening(cfg):
-        return f"no gateway daemon listening at {endpoint} (is `cellgate run` running?)"
+        return not_listening(cfg)
     creds = credentials_of(cfg)
     user = f"user {creds[0]!r}" if creds else "no user (zenoh.credentials_file is not set)"
     return (

@@ -39,6 +39,18 @@ def try_fifo(priority: int) -> bool:
     return True
 
 
+def end(proc: subprocess.Popen, sig: int, timeout: float) -> int:
+    """Send `sig` to a running process, wait up to `timeout` s, then SIGKILL; its exit status."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
+
 def vcan_present() -> bool:
     """A SocketCAN vcan0 exists here (inside the harness's UML, or a Linux host with CAN)."""
     return Path("/sys/class/net/vcan0").exists()
@@ -149,13 +161,8 @@ class Candump:
         return self
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout=3)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        if self.proc is not None:
+            end(self.proc, signal.SIGINT, 3)
         self._file.close()
 
     def frames(self) -> list[Frame]:
@@ -197,13 +204,8 @@ class Cyclictest:
         return self
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)  # it writes its JSON on the way out
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        if self.proc is not None:
+            end(self.proc, signal.SIGINT, 10)  # it writes its JSON on the way out
 
     def summary(self, over_ms: tuple[float, ...]) -> str:
         """One line: wake-ups, max latency, and how many were later than each of `over_ms`."""
@@ -239,12 +241,7 @@ def daemon_process(cfg_path: Path, workdir: Path, ready_s: float = 120.0):
                 time.sleep(0.2)
             yield daemon
         finally:
-            daemon.terminate()
-            try:
-                daemon.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                daemon.kill()
-                daemon.wait()
+            end(daemon, signal.SIGTERM, 30)
 
 
 class DrivesProcess:
@@ -318,12 +315,6 @@ class DrivesProcess:
         """SIGTERM and wait: returns the exit status (0 = clean)."""
         if self.proc is None:
             return 0
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        status = end(self.proc, signal.SIGTERM, timeout)
         self._err.close()
-        return self.proc.returncode
+        return status

@@ -21,18 +21,24 @@ def _cfg():
     return load_config(overrides={"zenoh": {"endpoint": f"tcp/127.0.0.1:{free_port()}"}})
 
 
-def test_a_command_that_finds_no_route_yet_is_asked_again_and_runs_once():
-    """A peer session opens after Zenoh's scouting delay whether or not the daemon's declarations
-    have come in (a loaded machine, a daemon stopped for a moment); a query sent before then ends
-    at once, unheard. The client asks again until its timeout, with the same request id."""
-    cfg = _cfg()
-    seen: list[str] = []
+def _status_answerer(seen: list[str]):
+    """A stand-in for the daemon's status queryable: notes each request id, answers {"n": 1}."""
 
     def answer(query) -> None:
         seen.append(json.loads(query.payload.to_bytes())["request_id"])
         reply = CommandReply(stamp=time.time(), seq=len(seen), verb="status", ok=True, result={"n": 1})
         query.reply(query.key_expr, encode(reply))
 
+    return answer
+
+
+def test_a_command_that_finds_no_route_yet_is_asked_again_and_runs_once():
+    """A peer session opens after Zenoh's scouting delay whether or not the daemon's declarations
+    have come in (a loaded machine, a daemon stopped for a moment); a query sent before then ends
+    at once, unheard. The client asks again until its timeout, with the same request id."""
+    cfg = _cfg()
+    seen: list[str] = []
+    answer = _status_answerer(seen)
     hub = open_session(cfg, hub=True)  # listening, but its queryable comes later
     late = threading.Timer(
         1.5, lambda: hub.declare_queryable(KeySpace(cfg.cell_id).gateway_cmd("status"), answer)
@@ -63,12 +69,7 @@ def test_through_the_secure_hub_a_role_that_may_not_command_is_told_at_once(tmp_
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     base = load_config(PROJECT_CONFIG_DIR / "cell-secure.yaml", overrides={"zenoh": {"endpoint": endpoint}})
     hub = open_session(base, hub=True)
-
-    def answer(query) -> None:
-        reply = CommandReply(stamp=time.time(), seq=1, verb="status", ok=True, result={"n": 1})
-        query.reply(query.key_expr, encode(reply))
-
-    hub.declare_queryable(KeySpace(base.cell_id).gateway_cmd("status"), answer)
+    hub.declare_queryable(KeySpace(base.cell_id).gateway_cmd("status"), _status_answerer([]))
     users = {"operator": "change-me-operator", "monitor": "change-me-monitor"}
     try:
         for user, password in users.items():

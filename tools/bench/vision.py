@@ -266,9 +266,8 @@ def cramer_rao(cfg, meter: PoseMeter, d: float, tilt: float = 1.5) -> dict:
     v, u = np.mgrid[0 : crop.height, 0 : crop.width].astype(float)
     rho = _radius(plane_of(pose, crop), _rays(crop, u, v))
     # ... and only the sensor's own pixels (at near range the outer rings leave it)
-    on_sensor = (np.abs(u - crop.cx + cam.cx - (cam.width - 1) / 2) <= (cam.width - 1) / 2) & (
-        np.abs(v - crop.cy + cam.cy - (cam.height - 1) / 2) <= (cam.height - 1) / 2
-    )
+    us, vs = u - crop.cx + cam.cx, v - crop.cy + cam.cy  # the crop's pixels on the sensor
+    on_sensor = (us >= 0) & (us <= cam.width - 1) & (vs >= 0) & (vs <= cam.height - 1)
     used = ((rho < 0.5 * (tgt.edges[-1] + tgt.plate_mm)) & on_sensor).ravel()
     fx = Effects(noise=0, blur=blur, supersample=16 if d >= 1500 else 8)  # 8: quick at near range
     cols = []
