@@ -118,19 +118,18 @@ class _Pixels:
         self.target = target
         self.max_rho = edges[-1] + half
 
-    def polar(self, plane: PlanePose) -> tuple[np.ndarray, np.ndarray]:
-        """Target radius (mm) and angle (rad) where each pixel's ray meets the plane."""
-        a, b = self._in_plane(plane)
-        return np.hypot(a, b), np.arctan2(b, a)
-
-    def radius(self, plane: PlanePose) -> np.ndarray:
-        """Target radius (mm) alone (the finite differences need no angle)."""
-        return np.hypot(*self._in_plane(plane))
-
-    def _in_plane(self, plane: PlanePose) -> tuple[np.ndarray, np.ndarray]:
-        t = (plane.X0 @ plane.n) / (self.rays @ plane.n)
-        d = t[:, None] * self.rays - plane.X0
-        return d @ plane.e1, d @ plane.e2
+    def polar(self, planes: list[PlanePose]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Target radius (mm) and angle (rad) where each pixel's ray meets the first plane, and the
+        radius alone (N, k) on the k others (the finite differences need no angle): one matrix
+        product for all of them."""
+        axes = np.array([[p.n, p.e1, p.e2] for p in planes])  # (k + 1, 3 axes, 3)
+        centre = np.einsum("pj,paj->pa", np.array([p.X0 for p in planes]), axes)  # X0 on each axis
+        along = (self.rays @ axes.reshape(-1, 3).T).reshape(len(self.rays), len(planes), 3)
+        # the ray meets a plane at t ray, t = X0.n / ray.n; its offset from the centre along e1, e2
+        t = centre[:, 0] / along[..., 0]
+        a = t * along[..., 1] - centre[:, 1]
+        b = t * along[..., 2] - centre[:, 2]
+        return np.hypot(a[:, 0], b[:, 0]), np.arctan2(b[:, 0], a[:, 0]), np.hypot(a[:, 1:], b[:, 1:])
 
 
 def _distinct_pixels(uv: np.ndarray, width: int) -> np.ndarray:
@@ -208,7 +207,7 @@ def fit_pixels(
         it = step_count
         px_per_mm = cam.fx / plane.X0[2]
         sigma_mm = sigma_px / px_per_mm
-        rho, phi = pix.polar(plane)
+        rho, phi, moved = pix.polar([plane, *(apply(plane, step, cam) for step in np.diag(_EPS))])
         use = rho < pix.max_rho
         nearest = np.searchsorted(0.5 * (edges[1:] + edges[:-1]), rho)  # argmin |rho - edge|, ties low
         sector = np.floor((phi + np.pi) / (2 * np.pi) * SECTORS).astype(int) % SECTORS
@@ -217,10 +216,7 @@ def fit_pixels(
         t = ((phi + np.pi) / (2 * np.pi) * SECTORS) % 1.0 - 0.5
         p, dp_drho, dp_dls = _profile(rho, nearest, edges, sigma_mm, use)
         dp = np.empty((rho.size, POSE_PARAMS + 1))
-        for i in range(POSE_PARAMS):
-            step = np.zeros(POSE_PARAMS)
-            step[i] = _EPS[i]
-            dp[:, i] = dp_drho * (pix.radius(apply(plane, step, cam)) - rho) / _EPS[i]
+        dp[:, :-1] = dp_drho[:, None] * (moved - rho[:, None]) / _EPS
         dp[:, -1] = dp_dls
         basis = np.stack([np.ones_like(t), t, p, t * p], axis=-1)
         w = use.astype(float)

@@ -50,22 +50,25 @@ def plane_of(pose_B: Sequence[float], cam: Camera) -> PlanePose:
     return pose_to_plane(p[:3], rotation_from_rpy(*p[3:]), cam)
 
 
-def _rays(cam: Camera, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Camera-frame ray directions (z = 1) through pixel coordinates u, v."""
-    uv = np.stack([u.ravel(), v.ravel()], axis=-1)
-    uv = cam.undistort_pixels(uv)
-    x = (uv[:, 0] - cam.cx) / cam.fx
-    y = (uv[:, 1] - cam.cy) / cam.fy
-    return np.stack([x, y, np.ones_like(x)], axis=-1).reshape(*u.shape, 3)
-
-
-def _radius(plane: PlanePose, rays: np.ndarray) -> np.ndarray:
-    """Radius on the target (mm) where each ray meets the plane; inf for rays missing it."""
-    denom = rays @ plane.n
+def target_radius(plane: PlanePose, cam: Camera, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Radius on the target (mm) where the ray through each pixel (u, v) meets the plane; inf for
+    rays missing it. u and v broadcast: a row of columns and a column of rows give the whole grid at
+    the cost of a few image-sized operations (no lens distortion: the rays are separable)."""
+    if cam.distortion is None:
+        x, y = (u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy
+    else:
+        u, v = np.broadcast_arrays(u, v)
+        uv = cam.undistort_pixels(np.stack([u.ravel(), v.ravel()], axis=-1))
+        x = ((uv[:, 0] - cam.cx) / cam.fx).reshape(u.shape)
+        y = ((uv[:, 1] - cam.cy) / cam.fy).reshape(u.shape)
+    # the ray (x, y, 1) meets the plane at t (x, y, 1) with t = X0.n / (ray.n); its in-plane offset
+    # from the centre along e1 and e2 is t (ray.e) - X0.e
+    n, e1, e2, X0 = plane.n, plane.e1, plane.e2, plane.X0
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = (plane.X0 @ plane.n) / denom
-        d = t[..., None] * rays - plane.X0
-        rho = np.hypot(d @ plane.e1, d @ plane.e2)
+        t = (X0 @ n) / (n[0] * x + n[1] * y + n[2])
+        a = t * (e1[0] * x + e1[1] * y + e1[2]) - X0 @ e1
+        b = t * (e2[0] * x + e2[1] * y + e2[2]) - X0 @ e2
+        rho = np.hypot(a, b)
     return np.where((t > 0) & np.isfinite(rho), rho, np.inf)
 
 
@@ -156,23 +159,24 @@ def render_frame(
 def _paint_target(img, plane: PlanePose, tgt: RingTarget, cam: Camera, box, S: int) -> None:
     """Composite the plate over the scene in `box`, supersampling the pixels that straddle an edge."""
     u0, v0, u1, v1 = box
-    v, u = np.mgrid[v0:v1, u0:u1].astype(np.float64)
-    rho = _radius(plane, _rays(cam, u, v))
+    u = np.arange(u0, u1, dtype=np.float64)[None, :]
+    v = np.arange(v0, v1, dtype=np.float64)[:, None]
+    rho = target_radius(plane, cam, u, v)
     scene = img[v0:v1, u0:u1]
     value = tgt.intensity(rho)
     out = np.where(np.isnan(value), scene, value)
-    # mm of radius per pixel: a pixel whose centre lies within ~1 px of an edge may straddle it.
+    # mm of radius per pixel: a pixel whose centre lies within ~1 px of an edge may straddle it,
+    # that is, an edge lies between rho - step and rho + step.
     gy, gx = np.gradient(np.where(np.isfinite(rho), rho, 0.0))
     step = np.hypot(gx, gy) + 1e-9
     edges = np.append(tgt.edges, tgt.plate_mm)
-    near = np.min(np.abs(rho[..., None] - edges), axis=-1) < 1.0 * step
+    near = np.searchsorted(edges, rho - step) != np.searchsorted(edges, rho + step)
     iy, ix = np.nonzero(near)
     if iy.size:
         off = (np.arange(S) + 0.5) / S - 0.5
-        su = u[iy, ix][:, None, None] + off[None, None, :]
-        sv = v[iy, ix][:, None, None] + off[None, :, None]
-        su, sv = np.broadcast_arrays(su, sv)
-        srho = _radius(plane, _rays(cam, su, sv))
+        su = (u0 + ix)[:, None, None] + off[None, None, :]
+        sv = (v0 + iy)[:, None, None] + off[None, :, None]
+        srho = target_radius(plane, cam, su, sv)
         sval = tgt.intensity(srho)
         sval = np.where(np.isnan(sval), scene[iy, ix][:, None, None], sval)
         out[iy, ix] = sval.mean(axis=(1, 2))

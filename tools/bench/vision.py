@@ -36,7 +36,7 @@ from gateway.config import load_config  # noqa: E402
 from vision.camera import R_CB, Camera, axis_angle_deg, plane_to_pose_B, rotation_from_rpy  # noqa: E402
 from vision.lowrank import perturbed, refine  # noqa: E402
 from vision.measure import PoseMeter  # noqa: E402
-from vision.render import Effects, _radius, _rays, plane_of, render_frame  # noqa: E402
+from vision.render import Effects, plane_of, render_frame, target_radius  # noqa: E402
 
 RANGES = [500.0, 1000.0, 1500.0, 2000.0, 2500.0, 3000.0, 3500.0, 4000.0]
 COMPONENTS = ("x", "y", "z", "pitch", "yaw")  # frame B; x is the depth (along the camera's axis)
@@ -264,7 +264,7 @@ def cramer_rao(cfg, meter: PoseMeter, d: float, tilt: float = 1.5) -> dict:
     half = int(1.3 * tgt.plate_mm * cam.fx / d) + 12
     crop = Camera(cam.fx, cam.fy, half + 0.5, half + 0.5, 2 * half + 2, 2 * half + 2, cam.distance_mm)
     v, u = np.mgrid[0 : crop.height, 0 : crop.width].astype(float)
-    rho = _radius(plane_of(pose, crop), _rays(crop, u, v))
+    rho = target_radius(plane_of(pose, crop), crop, u, v)
     # ... and only the sensor's own pixels (at near range the outer rings leave it)
     us, vs = u - crop.cx + cam.cx, v - crop.cy + cam.cy  # the crop's pixels on the sensor
     on_sensor = (us >= 0) & (us <= cam.width - 1) & (vs >= 0) & (vs <= cam.height - 1)
