@@ -41,6 +41,7 @@ REJECT_SIGMAS = 3.5
 SATURATED_SIGMAS = 8.5  # ndtr(8.5) is 1 - 1e-17: an edge this far from a pixel is a step there
 MAX_PIXELS = 200000  # bounds the time on larger sensors; the shipped camera never reaches it
 EDGE_ERROR_PX = 0.0015  # independent edge-position error per zone (print, lens, edge model), px
+CONVERGED_SIGMAS = 0.2  # a step this many sigmas or less ends the iterations
 ZONE_OUTLIER_SHARE = 0.02  # noise alone puts 0.05 % of pixels beyond 3.5 sigma
 _EPS = np.array([2e-5, 2e-5, 2e-3, 2e-3, 2e-6])
 POSE_PARAMS = 5
@@ -245,8 +246,9 @@ def fit_pixels(
         delta = np.linalg.solve(normal, jw.T @ r)
         plane = apply(plane, delta[:POSE_PARAMS], cam)
         sigma_px = float(np.clip(sigma_px * np.exp(delta[-1]), 0.3, 6.0))
-        # Converged when the step is well inside its own uncertainty.
-        if np.all(np.abs(delta[:POSE_PARAMS]) < 0.05 * np.sqrt(np.diag(cov))):
+        # Converged when the step is well inside its own uncertainty: the step after one of 0.2 sigma
+        # was 0.0-0.1 sigma on tracked frames at 1-4 m, a variance of 1 % at most.
+        if np.all(np.abs(delta[:POSE_PARAMS]) < CONVERGED_SIGMAS * np.sqrt(np.diag(cov))):
             converged = True
             break
     return PixelFit(
