@@ -4,8 +4,9 @@ It stands in for the real camera and is the ground truth of the tests and the be
 ray-cast onto the target plane (exact perspective, optional lens distortion); pixels that straddle a
 ring edge are supersampled (S x S rays) so edges are anti-aliased at the sub-pixel level. Then, in
 the order light takes: background clutter (the scene, occluded by the plate), a partial occluder in
-front, an illumination gradient, optical blur (Gaussian), sensor noise (Gaussian, grey levels) and
-8-bit quantization.
+front, an illumination gradient, optical blur (Gaussian), the pixels' integration of the blurred
+light (all of these on a grid finer than the pixels: Effects.oversample), sensor noise (Gaussian,
+grey levels) and 8-bit quantization.
 """
 
 from __future__ import annotations
@@ -32,7 +33,14 @@ class Effects:
     relative illumination change from the image centre to its edge; occlusion: fraction of the plate
     covered by an occluder (a straight-edged object entering from a random side); clutter: number of
     random background shapes; supersample: rays per pixel side on edge pixels (16: the coverage error
-    of 8 x 8 rays still biased the far-range tilt by ~0.05 deg at 3 m)."""
+    of 8 x 8 rays still biased the far-range tilt by ~0.05 deg at 3 m); oversample: the optics are
+    rendered and blurred on a grid this many times finer than the pixels, which then average it.
+
+    Light is blurred before a pixel integrates it. Blurring the integrated pixels instead samples a
+    narrow Gaussian once per pixel: the edges then move with their sub-pixel phase, which with a
+    blur of 0.7-1 px biased the tilt at 2 m by 1.5-2.5x the noise's own error (0.005-0.008 deg, a
+    target 3 mm off the principal point). On a grid twice as fine the image is within 0.1 grey RMS
+    of one 6x as fine at the edges, against 0.24-0.58 grey when blurred at the pixels."""
 
     noise: float = 2.0
     blur: float = 1.0
@@ -40,6 +48,7 @@ class Effects:
     occlusion: float = 0.0
     clutter: int = 0
     supersample: int = 16
+    oversample: int = 2
 
 
 def plane_of(pose_B: Sequence[float], cam: Camera) -> PlanePose:
@@ -133,13 +142,23 @@ def render_frame(
     tgt = target or RingTarget.from_config(cfg)
     fx = effects or Effects()
     rng = rng or np.random.default_rng(0)
-    plane = plane_of(pose_B, cam)
+    k = max(int(fx.oversample), 1)
+    img = _optics(cfg, pose_B, rng, fx, cam.scaled(k) if k > 1 else cam, tgt, k)
+    if k > 1:  # each pixel integrates its k x k cells of the blurred light
+        img = img.reshape(cam.height, k, cam.width, k).mean(axis=(1, 3), dtype=np.float32)
+    if fx.noise > 0:
+        img += rng.normal(0.0, fx.noise, img.shape).astype(np.float32)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8) if quantize else img
 
+
+def _optics(cfg, pose_B, rng, fx: Effects, cam: Camera, tgt: RingTarget, k: int) -> np.ndarray:
+    """The light on the sensor, blurred, on `cam`'s grid (k times finer than the pixels)."""
+    plane = plane_of(pose_B, cam)
     img = np.full((cam.height, cam.width), SCENE_GREY, np.float32)
     _draw_clutter(img, fx.clutter, rng)
     box = plate_bbox(plane, tgt, cam, margin=2.0)
     if box is not None:
-        _paint_target(img, plane, tgt, cam, box, fx.supersample)
+        _paint_target(img, plane, tgt, cam, box, max(-(-fx.supersample // k), 1))
     if fx.occlusion > 0:
         c = cam.project(plane.X0)
         r = tgt.plate_mm * cam.fx / max(plane.X0[2], 1.0)
@@ -150,10 +169,8 @@ def render_frame(
         g = ((u - cam.cx) * np.cos(a) + (v - cam.cy) * np.sin(a)) / (0.5 * cam.width)
         img *= 1.0 + np.float32(fx.gradient) * g
     if fx.blur > 0:
-        img = cv2.GaussianBlur(img, (0, 0), fx.blur)
-    if fx.noise > 0:
-        img += rng.normal(0.0, fx.noise, img.shape).astype(np.float32)
-    return np.clip(np.rint(img), 0, 255).astype(np.uint8) if quantize else img
+        img = cv2.GaussianBlur(img, (0, 0), fx.blur * k)
+    return img
 
 
 def _paint_target(img, plane: PlanePose, tgt: RingTarget, cam: Camera, box, S: int) -> None:

@@ -27,6 +27,12 @@ from . import error_args, error_of
 from .follow import StatusFollower
 from .plant import CellPlant
 
+CAMERA_EFFECTS = Effects(supersample=4, oversample=1)
+"""The demo's camera, real-time and simulated: 4 x 4 rays on edge pixels and the blur on the pixels
+(0.1-0.2 s a frame at 1-4 m, 4-8x quicker than the bench's 16 x 16 rays on a grid twice as fine).
+What that costs: edges that move with their sub-pixel phase, up to 0.008 deg of tilt at 2 m
+(vision.render.Effects), about 0.02 mm at the engine's 165 mm rings: far inside its tolerance."""
+
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="camera_feed", description=__doc__.splitlines()[0])
@@ -41,8 +47,7 @@ def main(argv: list[str] | None = None) -> int:
 
     session = open_session(cfg)
     follower = StatusFollower(session, cfg.cell_id, plant.platform.joints)
-    # 4x4 rays on edge pixels: ~0.1 s a frame instead of ~0.6 s at 16x16 (the bench renders at 16x16).
-    camera = CameraSimulator(cfg, Effects(supersample=4), session=session, seed=args.seed)
+    camera = CameraSimulator(cfg, CAMERA_EFFECTS, session=session, seed=args.seed)
     period = 1.0 / cfg.camera.rate_hz
     due = time.monotonic()
     try:

@@ -76,11 +76,13 @@ def serve(stdin=None, stdout=None) -> None:
     stdin = stdin or sys.stdin.buffer
     stdout = stdout or sys.stdout.buffer
     from gateway.messaging.vision import CameraFrame
-    from vision.render import Effects, render_frame
+    from vision.render import render_frame
     from vision.service import VisionService
 
+    from .camera_feed import CAMERA_EFFECTS
+
     cfg, seed = pickle.load(stdin)
-    vision, effects = VisionService(cfg), Effects(supersample=4)
+    vision, effects = VisionService(cfg), CAMERA_EFFECTS
     while True:
         try:
             seq, pose_B, stamp = pickle.load(stdin)
