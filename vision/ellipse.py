@@ -5,7 +5,8 @@
 2. Sub-pixel edges: grey-level profiles along the ellipse normals, each edge located by the
    area (first-moment) method, which is unbiased for a symmetric blur and uses every sample.
 3. A robust conic fit per edge (algebraic fit with Hartley normalization, outliers rejected by
-   their Sampson distance), so occluded arcs drop out.
+   their Sampson distance), so occluded arcs drop out; an edge whose conic still fits several
+   times worse than the others' is set aside.
 4. Pose: the image of the circle centre is NOT the ellipse centre under tilt (the near side of a
    tilted circle is magnified more): it is the point whose polar line is the same for every
    concentric ring, i.e. the distinct generalized eigenvector of a pair of ring conics. Its common
@@ -25,6 +26,9 @@ from gateway.errors import CellgateError
 
 from .camera import Camera, PlanePose, plane_from_centre_normal
 from .target import RingTarget
+
+FOREIGN_RMS_RATIO = 3.0  # an edge's conic this many times worse than the edges' median is set aside
+FOREIGN_RMS_MIN_PX = 0.1  # ... when worse than this too (the median is ~0.03 px at noise 2 grey)
 
 
 class TargetNotFound(CellgateError, ValueError):
@@ -319,6 +323,16 @@ def refine_edge(img, blob, k, dark_inside, half_width, cam: Camera) -> EdgeFit |
     return EdgeFit(k, pts_u[inl], C, float(np.sqrt(np.mean(r**2))), float(inl.sum() / n))
 
 
+def _alike(fits: list[EdgeFit]) -> list[EdgeFit]:
+    """The edges whose conics fit about as well as the others': one that fits several times worse
+    followed a foreign edge (an occluder's) over much of its arc. Seen: one ring at 1.7 px RMS
+    beside six at 0.03 px, a quarter of the plate occluded."""
+    if len(fits) < 3:
+        return fits
+    limit = max(FOREIGN_RMS_RATIO * float(np.median([f.rms_px for f in fits])), FOREIGN_RMS_MIN_PX)
+    return [f for f in fits if f.rms_px <= limit]
+
+
 # --- pose from the concentric conics -----------------------------------------------------------
 def centre_from_conics(Qs: list[np.ndarray], weights: list[float]) -> np.ndarray:
     """Image of the common centre (homogeneous, z = 1) of concentric circles from their conics.
@@ -382,6 +396,7 @@ def estimate(gray: np.ndarray, target: RingTarget, cam: Camera) -> EllipseEstima
         f = refine_edge(img, blob, k, target.dark_inside(k), half, cam)
         if f is not None and f.inlier_fraction > 0.3:
             fits.append(f)
+    fits = _alike(fits)
     if len(fits) < 2:
         raise TargetNotFound(f"only {len(fits)} ring edge(s) could be fitted (need 2)")
     plane, centre_px = pose_from_conics(fits, target, cam)

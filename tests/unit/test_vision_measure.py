@@ -104,6 +104,18 @@ def test_occlusion_and_clutter_tolerated(cfg, meter):
     assert err["lateral_mm"] < 0.1 and err["tilt_deg"] < 0.3, err
 
 
+def test_an_occluder_that_draws_one_rings_conic_astray_sets_only_that_ring_aside(cfg, meter):
+    # A frame of the bench (1 m, a sixth of the plate occluded): the 135 mm ring's conic followed
+    # the occluder's edge (1.7 px RMS, six others at 0.03 px) and the frame was refused.
+    pose = [3000.0, 0.032, -4.406, -1.991, -2.052, 0.984]
+    fx = Effects(noise=2.0, blur=1.04, gradient=0.1, clutter=12, occlusion=0.169)
+    r = meter.measure(render_frame(cfg, pose, np.random.default_rng(0), fx))
+    assert r.valid, r.reason
+    assert r.details["edges_used"] == 6
+    err = errors(r, pose)
+    assert err["lateral_mm"] < 0.01 and err["tilt_deg"] < 0.01, err
+
+
 @pytest.mark.parametrize(
     ("make", "reason"),
     [
