@@ -118,10 +118,10 @@ def _occlude(img: np.ndarray, centre: np.ndarray, radius: float, fraction: float
     a = rng.uniform(0, 2 * np.pi)
     d = np.array([np.cos(a), np.sin(a)])
     h, w = img.shape
-    v, u = np.mgrid[0:h, 0:w]
-    signed = (u - centre[0]) * d[0] + (v - centre[1]) * d[1] - x * radius
-    cover = np.clip(0.5 + signed, 0.0, 1.0)
-    img[:] = img * (1 - cover) + OCCLUDER_GREY * cover
+    u, v = np.arange(w, dtype=np.float32)[None, :], np.arange(h, dtype=np.float32)[:, None]
+    signed = (u - np.float32(centre[0])) * np.float32(d[0]) + ((v - np.float32(centre[1])) * np.float32(d[1]))
+    cover = np.clip(signed + np.float32(0.5 - x * radius), 0.0, 1.0)
+    img += (np.float32(OCCLUDER_GREY) - img) * cover
 
 
 def render_frame(
@@ -145,7 +145,7 @@ def render_frame(
     k = max(int(fx.oversample), 1)
     img = _optics(cfg, pose_B, rng, fx, cam.scaled(k) if k > 1 else cam, tgt, k)
     if k > 1:  # each pixel integrates its k x k cells of the blurred light
-        img = img.reshape(cam.height, k, cam.width, k).mean(axis=(1, 3), dtype=np.float32)
+        img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)  # k x k means
     if fx.noise > 0:
         img += rng.normal(0.0, fx.noise, img.shape).astype(np.float32)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8) if quantize else img
@@ -165,9 +165,10 @@ def _optics(cfg, pose_B, rng, fx: Effects, cam: Camera, tgt: RingTarget, k: int)
         _occlude(img, c, r, min(fx.occlusion, 1.0), rng)
     if fx.gradient:
         a = rng.uniform(0, 2 * np.pi)
-        v, u = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float32)
-        g = ((u - cam.cx) * np.cos(a) + (v - cam.cy) * np.sin(a)) / (0.5 * cam.width)
-        img *= 1.0 + np.float32(fx.gradient) * g
+        scale = fx.gradient / (0.5 * cam.width)  # relative change per pixel along the direction a
+        gu = (1.0 + scale * (np.arange(cam.width) - cam.cx) * np.cos(a)).astype(np.float32)[None, :]
+        gv = (scale * (np.arange(cam.height) - cam.cy) * np.sin(a)).astype(np.float32)[:, None]
+        img *= gu + gv
     if fx.blur > 0:
         img = cv2.GaussianBlur(img, (0, 0), fx.blur * k)
     return img
