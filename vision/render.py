@@ -39,8 +39,9 @@ class Effects:
     Light is blurred before a pixel integrates it. Blurring the integrated pixels instead samples a
     narrow Gaussian once per pixel: the edges then move with their sub-pixel phase, which with a
     blur of 0.7-1 px biased the tilt at 2 m by 1.5-2.5x the noise's own error (0.005-0.008 deg, a
-    target 3 mm off the principal point). On a grid twice as fine the image is within 0.1 grey RMS
-    of one 6x as fine at the edges, against 0.24-0.58 grey when blurred at the pixels."""
+    target 3 mm off the principal point). On a grid twice as fine the edge pixels are within
+    0.06-0.11 grey RMS of a grid 6x as fine (blur 1-0.7 px), against 0.24-0.64 grey when blurred on
+    the pixels."""
 
     noise: float = 2.0
     blur: float = 1.0
