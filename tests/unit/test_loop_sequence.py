@@ -122,6 +122,10 @@ def test_every_cycle_through_start_swap_pause_resume_abort_move_start_and_fault(
     gw.wait_idle(120.0)
     gw.command("start", StartRequest())
     _wait(lambda: loop.state == "FAULT" and loop.playback is not None and loop.playback.stopped, "the stop")
+    # The script notes cycles in which the index stands before it is unhooked: unhooked at once, the
+    # cycle that stopped could go unnoted, and the last noted one was the ramp's last step (3e-6).
+    stopped_at = loop.cycle
+    _wait(lambda: max(script.playing) > stopped_at + 2, "cycles at rest")
     clock.on_tick = None
     for _ in range(20):  # a few cycles at rest after the stop
         cycle = loop.cycle
