@@ -120,7 +120,7 @@ def _occlude(img: np.ndarray, centre: np.ndarray, radius: float, fraction: float
     d = np.array([np.cos(a), np.sin(a)])
     h, w = img.shape
     u, v = np.arange(w, dtype=np.float32)[None, :], np.arange(h, dtype=np.float32)[:, None]
-    signed = (u - np.float32(centre[0])) * np.float32(d[0]) + ((v - np.float32(centre[1])) * np.float32(d[1]))
+    signed = (u - np.float32(centre[0])) * np.float32(d[0]) + (v - np.float32(centre[1])) * np.float32(d[1])
     cover = np.clip(signed + np.float32(0.5 - x * radius), 0.0, 1.0)
     img += (np.float32(OCCLUDER_GREY) - img) * cover
 
@@ -144,7 +144,7 @@ def render_frame(
     fx = effects or Effects()
     rng = rng or np.random.default_rng(0)
     k = max(int(fx.oversample), 1)
-    img = _optics(cfg, pose_B, rng, fx, cam.scaled(k) if k > 1 else cam, tgt, k)
+    img = _optics(pose_B, rng, fx, cam.scaled(k) if k > 1 else cam, tgt, k)
     if k > 1:  # each pixel integrates its k x k cells of the blurred light
         img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)  # k x k means
     if fx.noise > 0:
@@ -152,7 +152,7 @@ def render_frame(
     return np.clip(np.rint(img), 0, 255).astype(np.uint8) if quantize else img
 
 
-def _optics(cfg, pose_B, rng, fx: Effects, cam: Camera, tgt: RingTarget, k: int) -> np.ndarray:
+def _optics(pose_B, rng, fx: Effects, cam: Camera, tgt: RingTarget, k: int) -> np.ndarray:
     """The light on the sensor, blurred, on `cam`'s grid (k times finer than the pixels)."""
     plane = plane_of(pose_B, cam)
     img = np.full((cam.height, cam.width), SCENE_GREY, np.float32)
