@@ -10,10 +10,19 @@ run on the SYNC clock. The drive works in encoder counts; `AxisConfig` supplies 
 Set-point extrapolation (0x2001), as drives with a cyclic mode offer it in some form: with the
 set-point counter 0x2001:1 mapped in a synchronous RPDO and the SYNC carrying its counter, each
 CSP target names the SYNC it is for. At every SYNC the demand is the newest set-point, extrapolated
-over its age in SYNCs (0 when it came in time) at the velocity between the last two set-points; a
-set-point older than 0x2001:2 SYNCs is held. A late master thus costs the axis neither a stop nor
-a double step, and a set-point that came after its SYNC still counts; the gateway keeps its plan on
-the SYNCs (gateway.rt.loop).
+over its age in SYNCs (0 when it came in time) at the velocity between the last two set-points, for
+at most 0x2001:2 SYNCs; beyond that it holds where that extrapolation ends, also when the set-point
+itself came that late. The velocity is taken over the SYNCs in which the master's plan advanced
+(not those it held). A late master thus costs the axis neither a stop nor a double step, and a
+set-point that came after its SYNC still counts; the gateway keeps its plan on the SYNCs
+(gateway.rt.loop).
+
+The synchronous window (CiA 301 0x1007, us, 0 = none): a SYNC this simulator handles later than
+that after the bus received it gets no synchronous TPDO. A real drive answers within microseconds;
+this process, starved of CPU, answered SYNCs 1-7 periods late for seconds inside UML, and without
+a counter in the TPDO the master took each answer for that of its newest SYNC (a following error
+off by whole cycles of motion, for as long as the backlog lasted). CiA 301 lets a producer drop
+synchronous TPDOs outside the window; the master then sees a missing answer, not a wrong one.
 """
 
 from __future__ import annotations
@@ -131,6 +140,7 @@ class SimDrive:
         self.sync_count = 0
         self.tpdo_sent = 0
         self.stale_syncs = 0
+        self.window_syncs = 0
         self.bridged_syncs = 0
         self._counted = False  # a synchronous RPDO maps the set-point counter 0x2001:1
         self.on_fault: Callable[[SimDrive, int], None] | None = None
@@ -215,6 +225,7 @@ class SimDrive:
                 "tpdo_drop": self.tpdo_drop,
                 "syncs": self.sync_count,
                 "stale_syncs": self.stale_syncs,
+                "window_syncs": self.window_syncs,
                 "bridged_syncs": self.bridged_syncs,
             }
 
@@ -476,10 +487,16 @@ class SimDrive:
     def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
         with self.lock:
             # The bus's receive timestamp is wall-clock time (python-can: kernel or time.time()).
-            stale = timestamp > 0 and time.time() - timestamp > STALE_SYNC_S
+            age = time.time() - timestamp if timestamp > 0 else 0.0
+            stale = age > STALE_SYNC_S
+            # outside the synchronous window (0x1007): the master may already have the next SYNC,
+            # and a TPDO without the SYNC's counter would read as the answer to that one
+            window = self._p[(0x1007, 0)] * 1e-6
+            late = stale or 0 < window < age
             now = time.monotonic()
             self.sync_count += 1
             self.stale_syncs += stale
+            self.window_syncs += late and not stale
             self.last_sync = now
             self.sync_counter = data[0] if data else None
             if self._pending:
@@ -490,7 +507,7 @@ class SimDrive:
                 if self._counted:
                     self._take_setpoint()
             if self.node.nmt.state == "OPERATIONAL" and not self.silenced:
-                self._send_tpdos(send=not stale)
+                self._send_tpdos(send=not late)
             # CSP interpolation runs on the SYNC clock: every SYNC is one communication cycle period.
             self._advance(self.sync_period, now)
             self._send_events()
@@ -504,7 +521,8 @@ class SimDrive:
     def _send_tpdos(self, send: bool = True) -> None:
         """TPDOs sample the state at the SYNC, before the model integrates the following period.
 
-        `send` False (a stale SYNC) keeps the every-n-th-SYNC counts running and sends nothing.
+        `send` False (a stale SYNC, or one handled after its synchronous window) keeps the
+        every-n-th-SYNC counts running and sends nothing.
         """
         for plan in self._tpdos:
             plan.count += 1
@@ -631,11 +649,15 @@ class SimDrive:
             self.target_reached = abs(self.target - motor.counts) <= max(1, self._p[(0x6065, 0)] // 100)
 
     def _take_setpoint(self) -> None:
-        """The RPDO applied at this SYNC: the newest set-point, and the velocity since the one before."""
+        """The RPDO applied at this SYNC: the newest set-point, and the velocity since the one before,
+        over the SYNCs in which the master's plan advanced: beyond the extrapolation limit the drive
+        held, and the plan with it (gateway.rt.loop), so those SYNCs carry no motion."""
         new = (self.setpoint_counter, self.target)
         old = self.setpoint
         if old is not None and old[0] != new[0]:
-            self.setpoint_velocity = (new[1] - old[1]) / ((new[0] - old[0]) % SYNC_COUNTER_OVERFLOW)
+            apart = (new[0] - old[0]) % SYNC_COUNTER_OVERFLOW
+            held = max(0, apart - 1 - self._p[(0x2001, 2)])
+            self.setpoint_velocity = (new[1] - old[1]) / (apart - held)
         self.setpoint = new
 
     def _latch_csp_target(self, dt: float) -> None:
@@ -652,9 +674,9 @@ class SimDrive:
             self.setpoint_age = age = (self.sync_counter - counter) % SYNC_COUNTER_OVERFLOW
             if age:
                 self.bridged_syncs += 1
-                if age > limit:
-                    return  # too old to go on from: hold
-                target = target + age * self.setpoint_velocity
+                # older than the limit: where its extrapolation stops, as the master's plan counts it;
+                # also when it came that late itself (a write that a stalled master straddled)
+                target = target + min(age, limit) * self.setpoint_velocity
         elif not fresh:
             return  # no target since the last: hold (after an extrapolation, not back to the old one)
         low, high = self._p[(0x607D, 1)], self._p[(0x607D, 2)]

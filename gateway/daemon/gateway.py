@@ -79,7 +79,7 @@ class Gateway:
         self.cfg = cfg
         self.platform = PosePlatform.from_config(cfg)
         self.busload = check_bus_load(cfg)
-        self.master = Master(cfg, bus)
+        self.master = Master(cfg, bus, wall_clock=clock is None or not clock.stepped)
         self.record = RunRecord(cfg, record_dir) if record else None
         self.loop = RtLoop(cfg, self.master, clock=clock, record=self.record)
         self.motion = MotionInterface(self)

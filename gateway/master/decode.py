@@ -247,7 +247,7 @@ OBJECT_UNITS = {
     **dict.fromkeys((0x606C, 0x607F, 0x6081), "counts/s"),
     **dict.fromkeys((0x6083, 0x6084, 0x6085, 0x60C5), "counts/s^2"),
     **dict.fromkeys((0x1017, 0x6066), "ms"),
-    0x1006: "us",
+    **dict.fromkeys((0x1006, 0x1007), "us"),
 }
 
 

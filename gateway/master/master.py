@@ -6,8 +6,8 @@ Lifecycle (like a ros2_control hardware interface):
 - `boot()`: NMT reset communication, then wait for every node's boot-up or heartbeat; the timeout
   names the missing nodes.
 - `configure()`: in pre-operational, over SDO: mode 8 (CSP), the PDO layout, heartbeat producer
-  (0x1017) and consumer of the gateway's heartbeat (0x1016), following-error window (0x6065) and
-  software limits (0x607D) from the config.
+  (0x1017) and consumer of the gateway's heartbeat (0x1016), following-error window (0x6065),
+  software limits (0x607D) from the config, and the synchronous window (0x1007).
 - `start()`: NMT start, waiting until each node's heartbeat reports OPERATIONAL.
 - `enable(axes)` / `disable()`: the CiA 402 sequence, one transition at a time, each with its own
   timeout. It runs in a command thread while the real-time loop streams SYNC and RPDOs: the
@@ -18,8 +18,10 @@ Lifecycle (like a ros2_control hardware interface):
   runs it owns reception (`take_reception()`): canopen's notifier thread is
   stopped and `read()` dispatches every queued frame (TPDO feedback into `AxisLink`, heartbeats,
   EMCY, SDO replies for a command thread) through canopen's own listener. No receive thread then
-  competes with the loop for the GIL, and every TPDO is dispatched before the next SYNC is counted,
-  so it is attributed to the SYNC it answered. SDO is never used from the cyclic path.
+  competes with the loop for the GIL. A TPDO answers the newest SYNC on the bus before it (its
+  receive stamp against the SYNC's: one read after the loop sent the next SYNC still counts to its
+  own), or with counters the SYNC it names; a drive that answers outside its synchronous window
+  (0x1007) sends nothing. SDO is never used from the cyclic path.
 """
 
 from __future__ import annotations
@@ -129,12 +131,30 @@ class AxisLink:
         return f"node {self.node_id} ({self.axis})"
 
 
+SYNC_WINDOW_SHARE = 1.0
+"""The synchronous window (0x1007) as a share of the cycle, where TPDOs name no SYNC: a drive that
+answers later drops its TPDO (CiA 301) rather than send it after the next SYNC, where the master
+would read it as the answer to that one. Not less: the simulated drives in the gateway's process
+answer after the loop's own work in each cycle, at 2-3 ms of a 4 ms cycle on a loaded machine, and
+such an answer, read after the loop sent the next SYNC, still counts to its own SYNC by its
+receive stamp. With counters (a counted layout) the window is 0: every answer names its SYNC."""
+
+
 class Master:
     """CANopen master of the five axis drives on one bus."""
 
-    def __init__(self, cfg: CellConfig, bus: can.BusABC | None = None, layout: PdoLayout | None = None):
+    def __init__(
+        self,
+        cfg: CellConfig,
+        bus: can.BusABC | None = None,
+        layout: PdoLayout | None = None,
+        wall_clock: bool = True,
+    ):
+        """wall_clock False (simulated time, a stepped loop): no synchronous window, whose length is
+        wall-clock time, and the loop waits for every answer before it goes on anyway."""
         self.cfg = cfg
         self.layout = layout or layout_of(cfg)
+        self.wall_clock = wall_clock
         self._own_bus = bus is None
         self._bus = bus
         self.network = canopen.Network()
@@ -338,6 +358,7 @@ class Master:
 
     def sync(self) -> None:
         """Produce one SYNC (a prebuilt frame)."""
+        self.last_sync_stamp = time.time()  # before the send: a TPDO stamped earlier answers the last
         self.sync_count += 1
         msgs = self._sync_msgs
         if len(msgs) > 1:
@@ -448,9 +469,12 @@ class Master:
                 link.actual = values[0x6064]
                 counter = values.get(0x2001)  # the SYNC it sampled at, in a counted layout
                 link.feedback_at = self.sync_count
-                link.feedback_sync = self.sync_count - (
-                    0 if counter is None else (self.sync_counter - counter) % SYNC_COUNTER_OVERFLOW
-                )
+                if counter is not None:
+                    behind = (self.sync_counter - counter) % SYNC_COUNTER_OVERFLOW
+                else:  # the SYNC before it on the bus: it may be read after the loop sent the next
+                    stamp = pdo_map.timestamp
+                    behind = int(stamp is not None and stamp < self.last_sync_stamp)
+                link.feedback_sync = self.sync_count - behind
 
         return on_tpdo
 
@@ -462,6 +486,9 @@ class Master:
         sdo[0x6060].raw = MODE_CSP
         if 0x1006 in node.object_dictionary:  # communication cycle period: the SYNC period, us
             sdo[0x1006].raw = round(self.cfg.cycle_ms * 1000)
+        if 0x1007 in node.object_dictionary:  # synchronous window, us: see SYNC_WINDOW_SHARE
+            share = SYNC_WINDOW_SHARE if self.wall_clock and not self.layout.counted else 0.0
+            sdo[0x1007].raw = round(self.cfg.cycle_ms * 1000 * share)
         sdo[0x1017].raw = round(g.heartbeat_ms)
         if 0x1016 in node.object_dictionary:
             sdo[0x1016][1].raw = (g.node_id << 16) | round(g.heartbeat_timeout_ms)

@@ -30,13 +30,16 @@ gateway.setpoint_extrapolation_ms it holds. So a SYNC the loop wrote nothing for
 stalled, or a write straddling a kernel-timed SYNC: some drives got it before, the others after)
 is bridged on the path, and the plan keeps to the SYNCs: the targets written for SYNC n are the
 plan's sample n - lag, where lag counts only the SYNCs the drives held, beyond what they bridge
-(`_plan_sync`). No drive sees a step beyond the plan's own, nor stops and restarts after a gap it
-bridged. Without extrapolation (0 ms, drives that hold the last target) the plan advances only
-after a cycle whose RPDOs were all written before a SYNC that went out after them (the SYNC's
-kernel receive stamp later than the wall time the last RPDO send returned); otherwise the next
-cycle sends the same targets again. `held` in the record marks a cycle after bridged or held
-SYNCs, `sync` the SYNC each cycle's targets were for; a stall longer than gateway.stall_limit_ms
-ends in the gateway's controlled stop.
+(`_plan_sync`), counted from the newest SYNC whose targets were all written before it: a late
+write may reach some drives only with the next cycle's set-point, which supersedes it, so a drive
+goes on from the older one (counted from the late write, a gap past the limit ended two steps
+from where such a drive held, EMCY 0x8400). No drive sees a step beyond the plan's own, nor stops
+and restarts after a gap it bridged. Without extrapolation (0 ms, drives that hold the last
+target) the plan advances only after a cycle whose RPDOs were all written before a SYNC that
+went out after them (the SYNC's kernel receive stamp later than the wall time the last RPDO send
+returned); otherwise the next cycle sends the same targets again. `held` in the record marks a
+cycle after bridged or held SYNCs, `sync` the SYNC each cycle's targets were for; a stall longer
+than gateway.stall_limit_ms ends in the gateway's controlled stop.
 
 Events (state changes, faults, job progress) leave the cycle through a queue to a writer thread:
 no I/O in the cycle. `update()` is one deterministic cycle on whatever clock is passed in: the same
@@ -454,8 +457,6 @@ class RtLoop:
         master.write_targets(cmd)
         written = clock.now_ns()
         written_wall = time.time()
-        if self.bridge:  # what the drives go on from, whenever it reaches them
-            self._latched = (target_sync, lag)
         # 5. read, 6. SYNC ------------------------------------------------------------------------
         clock.nap_until(deadline - self.read_ns)
         read_start = clock.now_ns()

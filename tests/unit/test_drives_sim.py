@@ -142,6 +142,31 @@ def test_a_starved_drive_skips_the_tpdos_of_stale_syncs_and_answers_fresh_ones(c
     assert master.ids().count(0x181) == 1 and drive.sync_count == syncs + 6
 
 
+def test_a_sync_handled_after_its_synchronous_window_gets_no_tpdo(cell):
+    """0x1007 (us): a SYNC the drive gets to later than the window after the bus received it is
+    counted and its motion done, but not answered; one in time is; 0 means no window."""
+    master = cell[2]
+    node, drive = master.nodes["X"], cell[1]["X"]
+    node.sdo[0x1007].raw = 20_000  # 20 ms
+    node.nmt.state = "OPERATIONAL"
+    syncs = drive.sync_count
+    master.clear()
+    with drive.lock:  # handled 40 ms late
+        master.net.sync.transmit()
+        time.sleep(0.04)
+    time.sleep(0.02)
+    assert 0x181 not in master.ids() and drive.window_syncs == 1 and drive.stale_syncs == 0
+    master.sync()
+    assert master.ids().count(0x181) == 1 and drive.sync_count == syncs + 2
+    node.sdo[0x1007].raw = 0
+    master.clear()
+    with drive.lock:
+        master.net.sync.transmit()
+        time.sleep(0.04)
+    time.sleep(0.02)
+    assert master.ids().count(0x181) == 1 and drive.window_syncs == 1
+
+
 def test_synchronous_rpdo_acts_at_the_next_sync(cell):
     _, drives, master = cell
     node, drive = master.nodes["Y"], drives["Y"]

@@ -381,7 +381,11 @@ def test_sigkill_mid_job_keeps_the_record_and_a_restart_runs_a_job(tmp_path):
     last_wall = start["wall"] + rows["t_s"][-1] - rows["t_s"][running[0]]
     print(f"SIGKILL: the record's last cycle {1e3 * (killed - last_wall):.0f} ms before the kill")
     assert -0.05 < killed - last_wall < 0.6
-    assert rows["state"][-1] == STATES.index("RUNNING") and len(running) > 1.5 / cfg.cycle_s
+    # the job's cycles up to the kill, by their time: a loaded machine skips cycles (one CI run
+    # recorded 639 in 1.3 s of a 2 ms cycle), and a skipped cycle has no row
+    ran_s = rows["t_s"][running[-1]] - rows["t_s"][running[0]]
+    assert rows["state"][-1] == STATES.index("RUNNING") and ran_s > 1.4, ran_s
+    assert (np.diff(rows["cycle"]) == 1).all()  # no row lost before the last flush
     assert not [e for e in events if e["kind"] == "job_end"]
     assert_within_vmax(cfg, rows)
     assert_a_restart_runs_a_job(tmp_path, cfg_path, cfg)

@@ -69,8 +69,9 @@ def wait_for(predicate, timeout: float = 20.0, loop=None) -> None:
 def cell(tmp_path):
     """(cfg, drives, gateway): enabled and holding, on a private virtual channel."""
 
-    def make(kernel_sync: KernelSyncBus | None = None, **overrides):
-        """kernel_sync: the gateway's bus, timing SYNC as socketcan's broadcast manager does."""
+    def make(kernel_sync: KernelSyncBus | None = None, drives_bus=VirtualBus, **overrides):
+        """kernel_sync: the gateway's bus, timing SYNC as socketcan's broadcast manager does;
+        drives_bus: the class of the drives' bus."""
         channel = f"gw-test-{next(_channels)}"
         over = {
             # 4 ms, not the cell's 2: in one process with the loop, five simulated drives need about
@@ -83,7 +84,7 @@ def cell(tmp_path):
             **overrides,
         }
         cfg = load_config(overrides=over)
-        drives = DriveSet(cfg, can.Bus(interface="virtual", channel=channel)).start()
+        drives = DriveSet(cfg, drives_bus(channel=channel)).start()
         gw = Gateway(
             cfg,
             bus=kernel_sync.open(channel) if kernel_sync else can.Bus(interface="virtual", channel=channel),
@@ -486,6 +487,35 @@ def test_rpdos_straddling_kernel_timed_syncs_never_give_a_drive_a_double_step(ce
     assert (step <= vmax * cfg.cycle_s + 2 / cpu).all(), step.max(axis=0) / (vmax * cfg.cycle_s)
 
 
+def test_a_gap_beyond_the_extrapolation_limit_in_a_straddled_write_never_gives_a_double_step(cell):
+    """Set-point extrapolation, kernel-timed SYNC, every axis at 0.9 vmax: the loop stalled for 25
+    SYNCs between node 3's and node 4's RPDO (the drives go on for 12 SYNCs, then hold, and the plan
+    holds with them), then, a few cycles on, for 2.5 more. Each drive must end the gap where the
+    plan's count of held SYNCs puts it, whichever way the timing falls (one machine: several ways):
+    - nodes 4 and 5 got the straddled set-point only with the next cycle's, which superseded it: the
+      plan counts from the set-point before it (counted from the late write: two steps, 0x8400);
+    - they got it 25 SYNCs late, before a SYNC: held where its extrapolation would end, as the plan
+      counts it (held where the older one's ended: two steps);
+    - the velocity across the gap is the plan's over the SYNCs it advanced (over all 25 it was
+      half, and the extrapolation over the second stall fell behind the plan)."""
+    kernel = KernelSyncBus()
+    cfg, _drives, gw = stall_cell(
+        cell, kernel, stall_limit_ms=2000.0, sync_source="loop", setpoint_extrapolation_ms=50.0
+    )
+    loop = gw.loop
+    assert loop.bridge == 12
+    at = loop.cycle + n_cycles(cfg, 1.5)  # at full speed
+    cob_id = gw.master.links[3].target_pdo.cob_id
+    kernel.stall(cob_id, lambda: loop.cycle >= at, 25 * cfg.cycle_s)
+    loop.start_job(Job("fast", [fast_line(cfg, loop.current_q(), 0.9, 3.0)], id=1))
+    wait_for(lambda: kernel.straddled == 1, loop=loop)
+    again = loop.cycle + 3
+    kernel.stall(cob_id, lambda: loop.cycle >= again, 2.5 * cfg.cycle_s)
+    wait_for(lambda: loop.state in ("IDLE", "FAULT"), loop=loop)
+    assert kernel.straddled == 2, (loop.fault, loop.cycle)
+    assert loop.fault is None and loop.job.state == "completed", loop.fault
+
+
 def test_a_stall_beyond_the_stall_limit_stops_every_axis_along_the_path(cell):
     """The loop stalled for 0.4 s at 0.9 vmax, more than gateway.stall_limit_ms (250 ms): FAULT
     `stall` (the gateway's controlled stop along the path, not a drive's fault), the job paused at a
@@ -524,6 +554,69 @@ def test_a_faulted_slider_stops_its_partner_at_the_planned_pitch(cell, faulted):
     diff = (rows["actual"][:, 2] - rows["actual"][:, 3]) / cpu
     planned = plan.q[0, 2] - plan.q[0, 3]
     assert np.abs(diff - planned).max() <= 0.5, np.abs(diff - planned).max()
+
+
+def _following_error_at_speed(cell, tpdo_delay_ms: int) -> np.ndarray:
+    """Median following error per axis, in steps of the plan, over the constant-speed part of a
+    line at 0.9 vmax, with every drive's TPDOs sent `tpdo_delay_ms` after their SYNC."""
+    cfg, drives, gw = cell(cycle_ms=8.0, axes=wide_windows())
+    for drive in drives:
+        drive.write(0x2000, 2, tpdo_delay_ms)
+    loop = gw.loop
+    plan = fast_line(cfg, loop.current_q(), 0.9, 3.0)
+    loop.start_job(Job("fast", [plan], id=1))
+    wait_for(lambda: loop.state in ("IDLE", "FAULT"), 30.0, loop=loop)
+    assert loop.fault is None and loop.job.state == "completed", loop.fault
+    gw.record.flush()
+    _, rows, _ = read_record(gw.record.path)
+    vmax = np.array([cfg.axes[n].vmax for n in AXIS_NAMES])
+    cmd = rows["cmd"].astype(float)
+    speed = np.abs(np.diff(cmd, axis=0)) / np.array([cfg.axes[n].counts_per_unit for n in AXIS_NAMES])
+    cruising = (speed > 0.89 * vmax * cfg.cycle_s).all(axis=1)
+    assert cruising.sum() > n_cycles(cfg, 0.5)
+    return np.median(np.abs(rows["ferr"][1:][cruising]), axis=0) / (0.9 * vmax * cfg.cycle_s)
+
+
+def test_a_tpdo_read_after_the_loop_sent_the_next_sync_counts_to_its_own(cell):
+    """The loop sends SYNC itself and reads the bus half a cycle before it: a TPDO that comes after
+    that read and before the next SYNC (here sent 3 ms after the drives handled their SYNC, in an
+    8 ms cycle) is dispatched after the loop counted that SYNC. Its receive stamp says it answers
+    the one before: the following error at speed is the same as with TPDOs in time (measured
+    against the next, it was a step more on the axes whose TPDOs came after the read)."""
+    in_time = _following_error_at_speed(cell, 0)
+    late = _following_error_at_speed(cell, 3)
+    assert (np.abs(late - in_time) < 0.3).all(), (late, in_time)
+
+
+class LateDrivesBus(VirtualBus):
+    """The drives' bus, handing them each frame `late_s` after it was sent while `late_s` is set:
+    a simulator process that stays that far behind the bus (inside UML: 1-7 cycles, for seconds)."""
+
+    late_s = 0.0
+
+    def _recv_internal(self, timeout):
+        msg, filtered = super()._recv_internal(timeout)
+        if msg is not None and self.late_s:
+            time.sleep(max(0.0, msg.timestamp + self.late_s - time.time()))
+        return msg, filtered
+
+
+def test_a_drive_answering_cycles_late_is_not_read_as_a_following_error(cell):
+    """The drives handle every frame 5 cycles late for 0.4 s at 0.9 vmax (their motion, SYNC by SYNC,
+    unchanged). TPDOs that name no SYNC, taken for the answers to the newest one, read 5 cycles of
+    motion off (X: 2.5 mm against its 2 mm window); outside the synchronous window the drives send
+    none, and the gateway measures against the SYNCs it has answers to. The job completes."""
+    cfg, drives, gw = cell(cycle_ms=8.0, drives_bus=LateDrivesBus)
+    loop = gw.loop
+    plan = fast_line(cfg, loop.current_q(), 0.9, 3.0)
+    loop.start_job(Job("fast", [plan], id=1))
+    wait_for(lambda: loop.playback.u > n_cycles(cfg, 1.2), loop=loop)  # at full speed
+    drives.bus.late_s = 5 * cfg.cycle_s
+    time.sleep(0.4)
+    drives.bus.late_s = 0.0
+    wait_for(lambda: loop.state in ("IDLE", "FAULT"), loop=loop)
+    assert loop.fault is None and loop.job.state == "completed", loop.fault
+    assert all(d.window_syncs >= 20 for d in drives), [d.window_syncs for d in drives]
 
 
 @pytest.mark.parametrize("cycles", [1.5, 5.0])
