@@ -87,12 +87,12 @@ def _stall(pid: int, seconds: float) -> None:
 
 
 AS_IS = pytest.mark.xfail(
-    reason="issue 11, open: inside UML 10 of 18 attempts passed before 2026-12-17, 0 of 13 "
-    "that day; cyclictest beside, at the loop's FIFO 50 and 8 ms, saw wake-ups up to 87-180 ms late and "
-    "14-68 of them later than 40 ms per run (X crosses its 2 mm window in 37 ms at the job's speed); "
-    "the faults: a drive's heartbeat lost for 302-424 ms at rest, B1's or B2's following error or 0x8611 "
-    "in the job, the loop stalled 264 ms; and the client's command not reaching the daemon (a query "
-    "sent before its route was known; the client now asks again)",
+    reason="issue 11, open: inside UML 10 of 18 attempts passed before 2026-12-17, none of 27 "
+    "that day; the cell at 8 ms keeps the guest's one CPU all but full, and cyclictest beside, at the "
+    "loop's FIFO 50 and 8 ms, saw wake-ups up to 63-281 ms late; the faults: at rest a heartbeat lost "
+    "for 302-424 ms, the loop stalled 264-360 ms or feedback lost for 51 cycles; in the job the drives' "
+    "answers read cycles late (before 7f806c9, docs/rt-loop.md), or a held target's swing after the "
+    "loop stood still 56 ms (X's 0x8611)",
     strict=False,
 )
 STALLED = pytest.mark.xfail(
