@@ -174,7 +174,8 @@ class Master:
         self.kernel_sync = False
         self.last_sync_ns = 0
         self.last_sync_stamp = 0.0
-        """Receive timestamp (wall clock, from the kernel) of the newest kernel-timed SYNC read back."""
+        """Wall-clock stamp of the newest SYNC: the kernel's receive stamp of a kernel-timed one read
+        back, or the time just before `sync()` sent it. A TPDO stamped earlier answers the SYNC before."""
         self._last_read_ns = 0
         self._read_slack_ns = round(2 * cfg.cycle_s * 1e9)
 
