@@ -56,6 +56,7 @@ from gateway.config.simulation import DrivesConfig
 
 from .cia402 import State, StateMachine
 from .motor import Motor, Profile
+from .pdocodec import PdoCodec
 
 # Error codes (0x603F and EMCY), CiA 301 / CiA 402.
 ERR_FOLLOWING = 0x8611  # following error beyond 0x6065 for longer than 0x6066
@@ -96,12 +97,30 @@ _LIVE = {0x6041, 0x6061, 0x6062, 0x6064, 0x606C, 0x60F4, 0x603F, 0x1001, 0x1003,
 _SAMPLE_COUNTER = (0x2001, 3)  # the SYNC counter a TPDO samples at (the rest of 0x2001 is stored)
 
 
+class FrameClock:
+    """The wall and monotonic clocks, read once per received frame and shared by every drive the
+    frame reaches: a SYNC reaches all five. Inside UML each clock read is a system call of about
+    90 us, and two per drive per SYNC were a tenth of the drives' CPU at the 8 ms cycle. The drives
+    of one SYNC act at one instant, as drives on their own hardware would."""
+
+    def __init__(self) -> None:
+        self._stamp = -1.0
+        self._now = (0.0, 0.0)
+
+    def at(self, stamp: float) -> tuple[float, float]:
+        """(time.time(), time.monotonic()) when the frame received at `stamp` (> 0) is handled."""
+        if stamp <= 0 or stamp != self._stamp:
+            self._stamp, self._now = stamp, (time.time(), time.monotonic())
+        return self._now
+
+
 @dataclass
 class TpdoPlan:
     """One enabled TPDO: its canopen map (layout from the dictionary) and SYNC bookkeeping."""
 
     pdo: canopen.pdo.PdoMap
     every: int  # transmission type 1..240: every n-th SYNC; 0: on SYNC when changed; -1: event-driven
+    codec: PdoCodec | None
     count: int = 0
     last: bytes = b""
 
@@ -109,8 +128,17 @@ class TpdoPlan:
 class SimDrive:
     """A simulated servo drive for one axis (node id, scaling and limits from `axis`)."""
 
-    def __init__(self, name: str, axis: AxisConfig, drives: DrivesConfig, cycle_s: float, eds: Path):
+    def __init__(
+        self,
+        name: str,
+        axis: AxisConfig,
+        drives: DrivesConfig,
+        cycle_s: float,
+        eds: Path,
+        clock: FrameClock | None = None,
+    ):
         self.name = name
+        self.clock = clock or FrameClock()
         self.axis = axis
         self.cfg = drives
         self.cycle_s = cycle_s
@@ -126,6 +154,7 @@ class SimDrive:
         self._tpdos: list[TpdoPlan] = []
         self._event_tpdos: list[TpdoPlan] = []  # transmission type 254/255: sent when they change
         self._sync_rpdos: list[canopen.pdo.PdoMap] = []
+        self._rpdo_codecs: dict[int, PdoCodec | None] = {}  # by id() of the RPDO's map
         self._pending: set[int] = set()  # COB-IDs of synchronous RPDOs received since the last SYNC
         self._sync_cob: int | None = None
         self._master_cob: int | None = None
@@ -373,8 +402,12 @@ class SimDrive:
         return self.errors[subindex - 1] if subindex <= len(self.errors) else 0
 
     def _on_write(self, index: int, subindex: int, od, data: bytes) -> None:
-        """Every write, SDO or PDO, before it is stored; raising SdoAbortedError refuses it."""
+        """Every write through the LocalNode (SDO), before it is stored."""
         value = od.decode_raw(data) if od.data_type in canopen.objectdictionary.NUMBER_TYPES else None
+        self._written(index, subindex, value, data)
+
+    def _written(self, index: int, subindex: int, value: int | None, data: bytes) -> None:
+        """Every write, SDO or PDO, before it is stored; raising SdoAbortedError refuses it."""
         if index == 0x6040:
             self._controlword(value)
         elif index == 0x607A:
@@ -453,12 +486,17 @@ class SimDrive:
             if tpdo.enabled:  # a TPDO never receives on its own COB-ID
                 net.unsubscribe(tpdo.cob_id, tpdo.on_message)
         self._sync_rpdos = [p for p in self.node.rpdo.values() if p.enabled and p.trans_type <= 240]
+        self._rpdo_codecs = {id(p): PdoCodec.of(p) for p in self.node.rpdo.values() if p.enabled}
         self._counted = any((v.index, v.subindex) == (0x2001, 1) for p in self._sync_rpdos for v in p.map)
         self._tpdos = [
-            TpdoPlan(p, p.trans_type) for p in self.node.tpdo.values() if p.enabled and p.trans_type <= 240
+            TpdoPlan(p, p.trans_type, PdoCodec.of(p))
+            for p in self.node.tpdo.values()
+            if p.enabled and p.trans_type <= 240
         ]
         self._event_tpdos = [
-            TpdoPlan(p, -1) for p in self.node.tpdo.values() if p.enabled and p.trans_type >= 254
+            TpdoPlan(p, -1, PdoCodec.of(p))
+            for p in self.node.tpdo.values()
+            if p.enabled and p.trans_type >= 254
         ]
         self._pending.clear()
 
@@ -477,23 +515,32 @@ class SimDrive:
 
     def _apply(self, pdo: canopen.pdo.PdoMap) -> None:
         """Write a received PDO's mapped values into the dictionary (through the write handlers)."""
-        if len(pdo.data) < (pdo.length + 7) // 8:
+        data = pdo.data
+        if len(data) < (pdo.length + 7) // 8:
             self._emcy(ERR_PDO_LENGTH, self.error_register | 0x11)
             return
-        for var in pdo.map:
-            if var.length:
-                self.node.set_data(var.index, var.subindex, var.get_data())
+        codec = self._rpdo_codecs.get(id(pdo))
+        if codec is None:
+            for var in pdo.map:
+                if var.length:
+                    self.node.set_data(var.index, var.subindex, var.get_data())
+            return
+        store = self.node.data_store
+        for entry, value in zip(codec.entries, codec.unpack(data), strict=True):
+            chunk = bytes(data[entry.start : entry.end])
+            self._written(entry.index, entry.subindex, value, chunk)
+            store.setdefault(entry.index, {})[entry.subindex] = chunk
 
     def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
         with self.lock:
             # The bus's receive timestamp is wall-clock time (python-can: kernel or time.time()).
-            age = time.time() - timestamp if timestamp > 0 else 0.0
+            wall, now = self.clock.at(timestamp)
+            age = wall - timestamp if timestamp > 0 else 0.0
             stale = age > STALE_SYNC_S
             # outside the synchronous window (0x1007): the master may already have the next SYNC,
             # and a TPDO without the SYNC's counter would read as the answer to that one
             window = self._p[(0x1007, 0)] * 1e-6
             late = stale or 0 < window < age
-            now = time.monotonic()
             self.sync_count += 1
             self.stale_syncs += stale
             self.window_syncs += late and not stale
@@ -531,7 +578,7 @@ class SimDrive:
             plan.count = 0
             if not send:
                 continue
-            frame = self._sample(plan.pdo)
+            frame = self._sample(plan)
             if plan.every == 0 and frame == plan.last:
                 continue  # acyclic synchronous: only when changed
             plan.last = frame
@@ -544,16 +591,25 @@ class SimDrive:
             if not live:
                 plan.last = b""
                 continue
-            frame = self._sample(plan.pdo)
+            frame = self._sample(plan)
             if frame != plan.last:
                 plan.last = frame
                 self._transmit(plan.pdo.cob_id, frame)
 
-    def _sample(self, pdo: canopen.pdo.PdoMap) -> bytes:
-        for var in pdo.map:
-            if var.length:
-                var.set_data(self.node.get_data(var.index, var.subindex))
-        return bytes(pdo.data)
+    def _sample(self, plan: TpdoPlan) -> bytes:
+        pdo, codec = plan.pdo, plan.codec
+        if codec is None:
+            for var in pdo.map:
+                if var.length:
+                    var.set_data(self.node.get_data(var.index, var.subindex))
+            return bytes(pdo.data)
+        values = []
+        for entry in codec.entries:
+            value = self._on_read(entry.index, entry.subindex, entry.od)
+            if value is None:  # stored (or the dictionary's default)
+                value = entry.od.decode_raw(self.node.get_data(entry.index, entry.subindex))
+            values.append(value)
+        return codec.pack(values)
 
     def _transmit(self, cob_id: int, frame: bytes) -> None:
         """Send one TPDO frame, subject to the injected drop and delay."""
@@ -613,7 +669,7 @@ class SimDrive:
             self._send_events()
 
     def _on_master_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
-        self.master_seen = time.monotonic()
+        self.master_seen = self.clock.at(timestamp)[1]
 
     def _advance(self, dt: float, now: float) -> None:
         """One cycle of the drive: the position loop or the braking ramp, then the automatic transitions."""

@@ -14,7 +14,11 @@ import canopen
 
 from gateway.config import AXIS_NAMES, PROJECT_CONFIG_DIR, CellConfig
 
-from .drive import FOREVER, SimDrive
+from .drive import FOREVER, FrameClock, SimDrive
+
+SYNCED_WAKE_PERIODS = 4
+"""While SYNCs come the watchdogs run every this many periods (a master heartbeat judged up to that
+late; loss of SYNC is judged at the resolution once 10 periods went without one)."""
 
 
 def eds_path(cfg: CellConfig) -> Path:
@@ -43,8 +47,9 @@ class DriveSet:
         eds = eds_path(cfg)
         self._open_bus = None if isinstance(bus, can.BusABC) else bus
         self.bus = bus if self._open_bus is None else None
+        clock = FrameClock()
         self.drives = {
-            name: SimDrive(name, axis, cfg.drives, cfg.cycle_s, eds) for name, axis in cfg.axes.items()
+            name: SimDrive(name, axis, cfg.drives, cfg.cycle_s, eds, clock) for name, axis in cfg.axes.items()
         }
         self.network: canopen.Network | None = None
         self._stop = threading.Event()
@@ -126,8 +131,10 @@ class DriveSet:
     def _run_clock(self) -> None:
         """Between SYNCs: watchdogs (loss of SYNC, master heartbeat) and the drives' free-running ticks.
 
-        It wakes every `resolution` s or a little later: while SYNCs come, half a SYNC period after
-        one, never with one. A watchdog wake-up that coincided with the SYNC every few cycles delayed
+        It wakes every `resolution` s or a little later: while SYNCs come, every
+        SYNCED_WAKE_PERIODS periods, half a SYNC period after one, never with one (the SYNCs then
+        run the drives, so only the watchdogs are left; inside UML each wake-up is several system
+        calls of about 90 us). A watchdog wake-up that coincided with the SYNC every few cycles delayed
         a real-time master's SYNC on the shared CPUs (tools/bench/rt_loop.py: 1 cycle in 5 late by
         50-300 us).
 
@@ -142,7 +149,8 @@ class DriveSet:
             wake = now + resolution
             last = max(drive.last_sync for drive in drives)
             period = drives[0].sync_period
-            if now - last < 10 * period:  # SYNCs are coming: wake mid-cycle
+            if now - last < 10 * period:  # SYNCs are coming: wake mid-cycle, every few of them
+                wake = now + SYNCED_WAKE_PERIODS * period
                 wake = last + (math.ceil((wake - last) / period - 0.5) + 0.5) * period
             if self._stop.wait(wake - now):
                 return

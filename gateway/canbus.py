@@ -2,7 +2,7 @@
 
 Interfaces (`can.interface`):
 - `virtual`: python-can's in-process bus, the embedded default (as `LocalBus`, below).
-- `socketcan`: Linux SocketCAN (vcan0, can0).
+- `socketcan`: Linux SocketCAN (vcan0, can0), as `LeanSocketcanBus` (below).
 - `udp_multicast`: python-can's bus between processes on one host without SocketCAN. Its frames
   are IPv4 multicast datagrams, which would leave the machine on any real interface, so it opens
   only inside a network namespace that holds loopback alone (`python -m cellgate.netns -- CMD`).
@@ -10,6 +10,8 @@ Interfaces (`can.interface`):
 
 from __future__ import annotations
 
+import errno
+import functools
 import queue
 import socket
 import time
@@ -37,6 +39,8 @@ def open_bus(cfg: CanConfig) -> can.BusABC:
     try:
         if cfg.interface == "virtual":
             bus = LocalBus(channel=cfg.channel)
+        elif cfg.interface == "socketcan":
+            bus = lean_socketcan_bus()(channel=cfg.channel)
         else:
             bus = can.Bus(interface=cfg.interface, channel=cfg.channel)
     except (OSError, can.CanError, ImportError) as exc:
@@ -80,6 +84,64 @@ class LocalBus(VirtualBus):
                 all_sent = False
         if not all_sent:
             raise can.CanOperationError("Could not send message to one or more recipients")
+
+
+@functools.cache
+def lean_socketcan_bus() -> type[can.BusABC]:
+    """The LeanSocketcanBus class (python-can's socketcan module is imported on first use)."""
+    from can.interfaces.socketcan.socketcan import SocketcanBus, build_can_frame, capture_message
+
+    class LeanSocketcanBus(SocketcanBus):
+        """python-can's SocketCAN bus with one system call per frame where python-can makes three.
+
+        Inside UML every system call traps to the guest kernel through the host (about 90 us each,
+        measured), and python-can's recv is a clock read, a select and a recvmsg, its send a clock
+        read, a select and a send: at the 8 ms cycle the simulated drives' process spent the whole
+        CPU on it and fell behind the bus. Here the socket is non-blocking: recv first takes a
+        queued frame (EAGAIN: none), and only with nothing queued and a timeout above 0 waits as
+        python-can does; send writes at once, and only when the socket has no room selects for it
+        as python-can does."""
+
+        def __init__(self, *args, **kwargs) -> None:
+            super().__init__(*args, **kwargs)
+            self.socket.setblocking(False)
+
+        def recv(self, timeout: float | None = None) -> can.Message | None:
+            msg = self._take()
+            if msg is not None or (timeout is not None and timeout <= 0):
+                return msg
+            return super().recv(timeout)
+
+        def _take(self) -> can.Message | None:
+            """The next queued frame that passes the filters, or None without waiting."""
+            while True:
+                try:
+                    msg = capture_message(self.socket, self.channel == "")
+                except can.CanOperationError as exc:
+                    if exc.error_code in _WOULD_BLOCK:
+                        return None
+                    raise
+                if msg is None:
+                    return None
+                if not msg.channel and self.channel:
+                    msg.channel = self.channel
+                if self._is_filtered or self._matches_filters(msg):
+                    return msg
+
+        def send(self, msg: can.Message, timeout: float | None = None) -> None:
+            data = build_can_frame(msg)
+            try:
+                if self._send_once(data, str(msg.channel) if msg.channel else None) == len(data):
+                    return
+            except can.CanOperationError as exc:
+                if exc.error_code not in _WOULD_BLOCK:
+                    raise
+            super().send(msg, timeout)
+
+    return LeanSocketcanBus
+
+
+_WOULD_BLOCK = (errno.EAGAIN, errno.EWOULDBLOCK)
 
 
 def foreign_interfaces() -> list[str]:

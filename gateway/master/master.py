@@ -406,12 +406,13 @@ class Master:
         """
         bus, listeners = self._bus, self.network.listeners
         self._excuse_stall()
-        deadline = time.monotonic() + (timeout_s if until is not None else 0.0)
+        deadline = time.monotonic() + timeout_s if until is not None else None
         try:
             for _ in range(limit):
                 if until is not None and until():
                     return True
-                msg = bus.recv(max(0.0, deadline - time.monotonic()))
+                # not waiting: no clock read per frame (each a trapped system call inside UML)
+                msg = bus.recv(0.0 if deadline is None else max(0.0, deadline - time.monotonic()))
                 if msg is None:  # nothing queued, and no time left to wait
                     break
                 for listener in listeners:

@@ -135,20 +135,27 @@ def master(vcan_config):
     from canopen.profiles.p402 import BaseNode402
 
     from drives import eds_path
-    from gateway.canbus import enlarge_receive_buffer
+    from gateway.canbus import open_bus
 
-    net = canopen.Network()
+    # The gateway's SocketCAN bus (one system call per frame, gateway.canbus): python-can's own
+    # makes three, and inside UML the test's receiving thread then took two thirds of the CPU.
+    bus = open_bus(vcan_config.can)
+    # Only what a master reads: EMCY (and SYNC), TPDO1-4, SDO responses, heartbeats; not the RPDOs
+    # its own broadcast manager sends, which the socket would otherwise hear (half its frames).
+    bus.set_filters(
+        [{"can_id": base, "can_mask": 0x780} for base in (0x80, 0x180, 0x280, 0x380, 0x480, 0x580, 0x700)]
+    )
+    net = canopen.Network(bus)
     # As the gateway's CAN threads: the master's receiving thread (canopen's notifier, started by
     # connect, inherits its creator's policy) runs SCHED_FIFO above the drives. Under the normal
     # scheduler, below the drives, it fell behind the bus and canopen's state changes timed out.
     normal = os.sched_getparam(0)
     realtime = try_fifo(DRIVES_FIFO + 5)
     try:
-        net.connect(interface="socketcan", channel="vcan0")
+        net.connect()
     finally:
         if realtime:
             os.sched_setscheduler(0, os.SCHED_OTHER, normal)
-    enlarge_receive_buffer(net.bus)  # the test process may stall too: queue, do not drop
     eds = str(eds_path(vcan_config))
     net.axes = {}
     for name, axis in vcan_config.axes.items():

@@ -165,8 +165,19 @@ class Candump:
             end(self.proc, signal.SIGINT, 3)
         self._file.close()
 
-    def frames(self) -> list[Frame]:
-        """Frames logged so far (`(time) vcan0 ID#DATA` lines)."""
+    def frames(self, through: float | None = None, timeout: float = 30.0) -> list[Frame]:
+        """Frames logged so far (`(time) vcan0 ID#DATA` lines); with `through` (a time.time()), once
+        the log holds a frame received at or after it, waiting up to `timeout` s: candump runs under
+        the normal scheduler and may lag the bus by seconds, and a log that stops early reads as a
+        bus gone quiet."""
+        deadline = time.monotonic() + timeout
+        while True:
+            out = self._read()
+            if through is None or (out and out[-1].t >= through) or time.monotonic() > deadline:
+                return out
+            time.sleep(0.05)
+
+    def _read(self) -> list[Frame]:
         self._file.flush()
         out = []
         for line in self.path.read_text().splitlines():

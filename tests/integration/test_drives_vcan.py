@@ -37,7 +37,7 @@ def test_bootup_heartbeat_period_and_nmt(candump, start_drives, master, vcan_con
 
     def last_state(node, after):
         time.sleep(0.25)
-        hb = [f for f in _heartbeats(candump.frames(), node) if f.t > after]
+        hb = [f for f in _heartbeats(candump.frames(through=time.time()), node) if f.t > after]
         return hb[-1].data[0]
 
     node = master.axes["X"]
@@ -303,7 +303,7 @@ def test_fault_injection_silence_drop_and_delay(candump, start_drives, master):
     time.sleep(0.5)
     assert drives.control("silence 2 on").startswith("ok")
     time.sleep(0.5)
-    frames = candump.frames()
+    frames = candump.frames(through=time.time())
     ids = {f.can_id for f in frames}
     assert 0x705 not in ids and 0x185 not in ids  # silenced from the start: no boot-up, nothing
     assert 0x183 not in ids and 0x703 in ids  # TPDOs dropped, heartbeat alive
@@ -314,7 +314,7 @@ def test_fault_injection_silence_drop_and_delay(candump, start_drives, master):
     assert drives.control("bogus 1 2").startswith("error:")
     master.sync.stop()  # then every delayed TPDO is out
     time.sleep(0.3)
-    frames = candump.frames()
+    frames = candump.frames(through=time.time())  # the heartbeats go on
     t1, t4 = ([f.t for f in frames if f.can_id == cob] for cob in (0x181, 0x184))
     # node 1 went operational a few SYNCs earlier: pair the last ten, sent in the same SYNCs
     assert all(b - a >= 0.025 for a, b in zip(t1[-10:], t4[-10:]))
