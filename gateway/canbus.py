@@ -14,6 +14,7 @@ import errno
 import functools
 import queue
 import socket
+import struct
 import time
 
 import can
@@ -92,33 +93,36 @@ def lean_socketcan_bus() -> type[can.BusABC]:
     from can.interfaces.socketcan.socketcan import SocketcanBus, build_can_frame, capture_message
 
     class LeanSocketcanBus(SocketcanBus):
-        """python-can's SocketCAN bus with one system call per frame where python-can makes three.
+        """python-can's SocketCAN bus with one system call per frame received or sent.
 
-        Inside UML every system call traps to the guest kernel through the host (about 90 us each,
-        measured), and python-can's recv is a clock read, a select and a recvmsg, its send a clock
-        read, a select and a send: at the 8 ms cycle the simulated drives' process spent the whole
-        CPU on it and fell behind the bus. Here the socket is non-blocking: recv first takes a
-        queued frame (EAGAIN: none), and only with nothing queued and a timeout above 0 waits as
-        python-can does; send writes at once, and only when the socket has no room selects for it
-        as python-can does."""
+        Inside UML every system call traps to the guest kernel through the host (92 us each,
+        measured 2026-12-25; 0.4 us on the host), and python-can's recv is a clock read, a select
+        and a recvmsg, its send a clock read, a select and a send: at the 8 ms cycle the simulated
+        drives' process spent the guest's whole CPU on it and fell behind the bus. Here a wait is
+        the kernel's (SO_RCVTIMEO on the blocking socket, set again only when the timeout changes:
+        a notifier thread always asks the same), a poll (timeout 0) is one recvmsg with
+        MSG_DONTWAIT, and a send is one send with MSG_DONTWAIT that falls back to python-can's
+        select-and-send only when the socket has no room. A frame that the filters refuse outside
+        the kernel restarts the wait (kernel filters, python-can's for socketcan, never do)."""
 
         def __init__(self, *args, **kwargs) -> None:
             super().__init__(*args, **kwargs)
-            self.socket.setblocking(False)
+            self._polling = _DontWait(self.socket)
+            self._waits: float | None = None
+            """The timeout SO_RCVTIMEO holds, s (None: none, a read blocks until a frame comes)."""
 
         def recv(self, timeout: float | None = None) -> can.Message | None:
-            msg = self._take()
-            if msg is not None or (timeout is not None and timeout <= 0):
-                return msg
-            return super().recv(timeout)
-
-        def _take(self) -> can.Message | None:
-            """The next queued frame that passes the filters, or None without waiting."""
+            poll = timeout is not None and timeout <= 0
+            if not poll and timeout != self._waits:
+                us = 0 if timeout is None else max(1, round(timeout * 1e6))  # a zero timeval: no timeout
+                tv = struct.pack("@ll", *divmod(us, 1_000_000))
+                self.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, tv)
+                self._waits = timeout
             while True:
                 try:
-                    msg = capture_message(self.socket, self.channel == "")
+                    msg = capture_message(self._polling if poll else self.socket, self.channel == "")
                 except can.CanOperationError as exc:
-                    if exc.error_code in _WOULD_BLOCK:
+                    if exc.error_code in _WOULD_BLOCK:  # nothing queued, or the wait ended
                         return None
                     raise
                 if msg is None:
@@ -129,16 +133,30 @@ def lean_socketcan_bus() -> type[can.BusABC]:
                     return msg
 
         def send(self, msg: can.Message, timeout: float | None = None) -> None:
-            data = build_can_frame(msg)
-            try:
-                if self._send_once(data, str(msg.channel) if msg.channel else None) == len(data):
-                    return
-            except can.CanOperationError as exc:
-                if exc.error_code not in _WOULD_BLOCK:
-                    raise
+            if self.channel != "":  # bound to one interface: no address to give
+                data = build_can_frame(msg)
+                try:
+                    if self.socket.send(data, socket.MSG_DONTWAIT) == len(data):
+                        return
+                except BlockingIOError:
+                    pass  # no room: python-can's select, as long as `timeout` allows
+                except OSError as error:
+                    raise can.CanOperationError(
+                        f"Failed to transmit: {error.strerror}", error.errno
+                    ) from error
             super().send(msg, timeout)
 
     return LeanSocketcanBus
+
+
+class _DontWait:
+    """A socket whose recvmsg never waits, for python-can's capture_message."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+
+    def recvmsg(self, bufsize: int, ancbufsize: int):
+        return self.sock.recvmsg(bufsize, ancbufsize, socket.MSG_DONTWAIT)
 
 
 _WOULD_BLOCK = (errno.EAGAIN, errno.EWOULDBLOCK)

@@ -26,7 +26,9 @@ CYCLE_MS = 8.0  # relaxed cycle inside UML: clock reads are trapped syscalls, on
 # within their cycle whatever the PC does. At normal priority they shared UML's one CPU with the
 # tests' client processes and fell 27 SYNCs behind, then silent for 51 cycles, mid-job.
 DRIVES_FIFO = 45
-UML_TIMEOUT_S = 1200.0
+# The whole UML run (every vcan test, reruns included): 12-20 min on this 2-core VM; past this one
+# slow day loses every result at once (2026-12-25: 1200 s ran out with three tests still rerunning).
+UML_TIMEOUT_S = 1800.0
 
 
 def try_fifo(priority: int) -> bool:

@@ -26,7 +26,7 @@ def _heartbeats(frames, node):
 def test_bootup_heartbeat_period_and_nmt(candump, start_drives, master, vcan_config):
     drives = start_drives("--heartbeat-ms", "50")
     time.sleep(1.2)
-    frames = candump.frames()
+    frames = candump.frames(through=time.time())
     for node in NODES:
         hb = _heartbeats(frames, node)
         assert hb and hb[0].data == b"\x00", f"node {node}: first frame is not the boot-up message"
@@ -41,28 +41,28 @@ def test_bootup_heartbeat_period_and_nmt(candump, start_drives, master, vcan_con
         return hb[-1].data[0]
 
     node = master.axes["X"]
-    mark = candump.frames()[-1].t
+    mark = time.time()
     node.nmt.state = "OPERATIONAL"
     assert last_state(1, mark) == 0x05
-    mark = candump.frames()[-1].t
+    mark = time.time()
     node.nmt.state = "STOPPED"
     assert last_state(1, mark) == 0x04
     with pytest.raises(canopen.SdoCommunicationError):
         node.sdo[0x1000].raw  # noqa: B018  (no SDO service in STOPPED)
     node.nmt.state = "PRE-OPERATIONAL"
-    assert last_state(1, candump.frames()[-1].t) == 0x7F
+    assert last_state(1, time.time()) == 0x7F
     assert node.sdo[0x1000].raw == 0x00020192
     node.sdo[0x1017].raw = 80
-    mark = candump.frames()[-1].t
+    mark = time.time()
     node.nmt.state = "RESET"  # reset node: boot-up again, dictionary back to defaults
     time.sleep(0.4)
-    hb = [f.data for f in _heartbeats(candump.frames(), 1) if f.t > mark]
+    hb = [f.data for f in _heartbeats(candump.frames(through=time.time()), 1) if f.t > mark]
     assert b"\x00" in hb and set(hb[hb.index(b"\x00") + 1 :]) == {b"\x7f"}  # boot-up, then pre-op
     assert node.sdo[0x1017].raw == 50  # the configured value, not the one written before the reset
-    mark = candump.frames()[-1].t
+    mark = time.time()
     node.nmt.state = "RESET COMMUNICATION"
     time.sleep(0.3)
-    assert b"\x00" in [f.data for f in _heartbeats(candump.frames(), 1) if f.t > mark]
+    assert b"\x00" in [f.data for f in _heartbeats(candump.frames(through=time.time()), 1) if f.t > mark]
     assert drives.stop() == 0  # clean exit on SIGTERM
 
 
@@ -180,7 +180,7 @@ def test_following_error_raises_emcy_8611_and_fault(candump, drives_process, mas
     assert node.state == "FAULT"
     assert node.sdo[0x603F].raw == 0x8611 and node.sdo[0x1003][1].raw == 0x8611
     assert node.sdo[0x1001].raw & 0x01
-    assert 0x8611 in _emcys(candump.frames(), node.id)
+    assert 0x8611 in _emcys(candump.frames(through=time.time()), node.id)
 
 
 def test_software_limit_target_is_refused_with_fault(candump, drives_process, master):
@@ -192,7 +192,7 @@ def test_software_limit_target_is_refused_with_fault(candump, drives_process, ma
     time.sleep(0.3)
     node.check_statusword()
     assert node.state == "FAULT" and node.sdo[0x603F].raw == 0x8612
-    assert 0x8612 in _emcys(candump.frames(), node.id)
+    assert 0x8612 in _emcys(candump.frames(through=time.time()), node.id)
     assert abs(node.sdo[0x6064].raw - start) <= 1  # it never moved toward the refused target
 
 
@@ -214,7 +214,7 @@ def test_loss_of_sync_faults_after_configured_periods(candump, drives_process, m
     time.sleep(vcan_config.drives.sync_loss_periods * CYCLE_S + 0.3)
     assert node.sdo[0x603F].raw == 0x8700
     assert node.sdo[0x6041].raw & 0x4F == 0x08
-    emcy = [f for f in candump.frames() if f.can_id == 0x84 and f.data[:2] == b"\x00\x87"]
+    emcy = [f for f in candump.frames(through=time.time()) if f.can_id == 0x84 and f.data[:2] == b"\x00\x87"]
     assert emcy and emcy[0].t - stopped >= vcan_config.drives.sync_loss_periods * CYCLE_S * 0.8
 
 
@@ -326,6 +326,11 @@ def test_candump_shows_every_service_cob_id(candump, start_drives, master):
     for node in nodes:
         node.state = "OPERATION ENABLED"
         drives.control(f"fault {node.id} 0x5000")
+    # the cyclic traffic has been logged many times over: stopped, it no longer keeps the CPU
+    # from candump (below the drives and the master), which then catches up
+    master.sync.stop()
+    for node in nodes:
+        node.rpdo[1].stop()
     services = (0x180, 0x200, 0x580, 0x600, 0x700, 0x080)
     ids = candump.cob_ids(expect={0x000, 0x080} | {base + n for n in NODES for base in services})
     for n in NODES:

@@ -179,7 +179,7 @@ def test_job_streams_sync_and_every_rpdo_every_cycle(candump, shared_cell):
     assert json.loads(out.stdout)["final"]["state"] == "completed"
     _check_end(cfg_path, short, client.next_status())
 
-    frames = candump.frames()
+    frames = candump.frames(through=time.time())
     syncs = [i for i, f in enumerate(frames) if f.can_id == 0x080]
     assert len(syncs) > 300
     rpdos = sorted(0x200 + cfg.axes[n].node_id for n in AXIS_NAMES)
@@ -206,7 +206,7 @@ def test_silenced_drive_stops_all_axes_and_resume_after_reset_completes(candump,
     drives.control("silence C on")
     status = _wait_status(client, lambda s: s.state == "FAULT", timeout=30)
     assert status.fault.axis == "C" and status.fault.kind in ("heartbeat", "feedback"), status.fault
-    frames = candump.frames()
+    frames = candump.frames(through=time.time())
     last_c = max(f.t for f in frames if f.can_id in (0x185, 0x705))
     fault_t = _fault_wall_time(cfg_path)
     budget = (HEARTBEAT_TIMEOUT_MS + 2 * DAEMON_CYCLE_MS) / 1000.0
