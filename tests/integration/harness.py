@@ -151,6 +151,8 @@ class Candump:
     def __init__(self, path: Path, channel: str = "vcan0") -> None:
         self.path, self.channel = path, channel
         self.proc: subprocess.Popen | None = None
+        self._frames: list[Frame] = []
+        self._offset = 0  # bytes of the log parsed into _frames
 
     def start(self) -> Candump:
         self._file = self.path.open("wb")
@@ -180,15 +182,21 @@ class Candump:
             time.sleep(0.05)
 
     def _read(self) -> list[Frame]:
+        """Every frame logged so far: the lines added since the last read are parsed (a job's log
+        is 80 000 lines, and parsing it all again each time took seconds inside UML)."""
         self._file.flush()
-        out = []
-        for line in self.path.read_text().splitlines():
+        with self.path.open("rb") as f:
+            f.seek(self._offset)
+            chunk = f.read()
+        whole = chunk.rfind(b"\n") + 1  # a line candump is still writing waits for the next read
+        self._offset += whole
+        for line in chunk[:whole].decode().splitlines():
             parts = line.split()
             if len(parts) != 3 or "#" not in parts[2]:
                 continue
             ident, _, data = parts[2].partition("#")
-            out.append(Frame(float(parts[0].strip("()")), int(ident, 16), bytes.fromhex(data)))
-        return out
+            self._frames.append(Frame(float(parts[0].strip("()")), int(ident, 16), bytes.fromhex(data)))
+        return list(self._frames)
 
     def cob_ids(self, expect: set[int] = frozenset(), timeout: float = 30.0) -> set[int]:
         """The COB-IDs logged so far; waiting up to `timeout` s for `expect` among them (candump runs
