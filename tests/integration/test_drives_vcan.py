@@ -210,7 +210,7 @@ def test_loss_of_sync_faults_after_configured_periods(candump, drives_process, m
     (node,) = _start_cyclic(master, ["B2"])
     node.state = "OPERATION ENABLED"
     master.sync.stop()
-    stopped = time.monotonic()
+    stopped = time.time()  # the clock of candump's stamps
     time.sleep(vcan_config.drives.sync_loss_periods * CYCLE_S + 0.3)
     assert node.sdo[0x603F].raw == 0x8700
     assert node.sdo[0x6041].raw & 0x4F == 0x08
